@@ -1,0 +1,115 @@
+"""Functional conformal prediction: the one-sided time-varying band SAFE takes from FAIL-Detect
+(adaptive modulation, Diquigiovanni et al.), calibrated on *successful* rollouts.
+
+For calibration scores y_i(t), i = 1..n (padded to a common length by repeating each
+rollout's last value), split D1 = first ⌊0.3·n⌋ (after a seeded shuffle), D2 = the rest:
+
+    μ(t)  = mean_{i∈D1} y_i(t)
+    e_i   = max_t |y_i(t) − μ(t)|                      (i ∈ D1)
+    k     = ⌈(n1 + 1)(1 − α)⌉
+    h(t)  = max_{i∈D1} |y_i(t) − μ(t)|                 if k > n1
+          = max_{i∈D1: e_i ≤ γ} |y_i(t) − μ(t)|,  γ = k-th smallest e_i   otherwise
+    h(t) += 1e-8
+    R_j   = max_t (y_j(t) − μ(t)) / h(t)               (j ∈ D2)
+    w     = quantile(R, 1 − α)  (linear interpolation)
+    band(t) = μ(t) + w·h(t)
+
+A rollout is flagged at the first t with s_t ≥ band(t). All α are calibrated in one vmapped call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+D1_FRACTION = 0.3
+H_EPS = 1e-8
+
+
+def pad_with_last(scores: jax.Array, lengths: jax.Array, length: int | None = None) -> jax.Array:
+    """[n, T] scores valid up to ``lengths`` → [n, length] with each row's last valid value repeated."""
+    T = scores.shape[1] if length is None else length
+    t = jnp.arange(T)[None, :]
+    idx = jnp.minimum(t, jnp.asarray(lengths)[:, None] - 1)
+    idx = jnp.minimum(idx, scores.shape[1] - 1)
+    return jnp.take_along_axis(scores, idx, axis=1)
+
+
+def _band_one_alpha(y1: jax.Array, y2: jax.Array, alpha: jax.Array):
+    n1 = y1.shape[0]
+    mu = y1.mean(0)
+    dev = jnp.abs(y1 - mu)  # [n1, T]
+    e = dev.max(1)  # [n1]
+    k = jnp.ceil((n1 + 1) * (1.0 - alpha)).astype(jnp.int32)
+    gamma = jnp.sort(e)[jnp.clip(k - 1, 0, n1 - 1)]
+    keep = jnp.where(k > n1, True, e <= gamma)
+    h = jnp.max(jnp.where(keep[:, None], dev, -jnp.inf), axis=0) + H_EPS
+    r = jnp.max((y2 - mu) / h, axis=1)
+    w = jnp.quantile(r, 1.0 - alpha)  # numpy's default "linear" method
+    return mu + w * h, mu, h, w
+
+
+@dataclasses.dataclass(frozen=True)
+class Bands:
+    alphas: np.ndarray  # [A]
+    upper: np.ndarray  # [A, T] the thresholds δ_t
+    mean: np.ndarray  # [A, T] μ(t) (same for every α)
+    width: np.ndarray  # [A, T] h(t)
+    w: np.ndarray  # [A]
+
+    def at(self, alpha: float) -> np.ndarray:
+        i = int(np.argmin(np.abs(self.alphas - alpha)))
+        if abs(self.alphas[i] - alpha) > 1e-9:
+            raise KeyError(f"alpha {alpha} was not calibrated; have {self.alphas.tolist()}")
+        return self.upper[i]
+
+
+@jax.jit
+def _calibrate(y: jax.Array, perm: jax.Array, alphas: jax.Array):
+    y = y[perm]
+    n1 = int(np.floor(D1_FRACTION * y.shape[0]))
+    return jax.vmap(_band_one_alpha, in_axes=(None, None, 0))(y[:n1], y[n1:], alphas)
+
+
+def calibrate(
+    scores: np.ndarray, lengths: np.ndarray, alphas, *, seed: int = 0, length: int | None = None
+) -> Bands:
+    """Bands for every α from successful calibration rollouts ``scores`` [n, T] (valid to ``lengths``).
+
+    ``length`` sets the band's horizon (default: the longest calibration rollout)."""
+    scores = np.asarray(scores, np.float32)
+    lengths = np.asarray(lengths)
+    alphas = np.atleast_1d(np.asarray(alphas, np.float32))
+    n = scores.shape[0]
+    if n < 4:
+        raise ValueError(f"functional CP needs at least 4 successful calibration rollouts, got {n}")
+    if np.any((alphas <= 0) | (alphas >= 1)):
+        raise ValueError(f"alphas must lie in (0, 1), got {alphas.tolist()}")
+    if np.any(lengths < 1):
+        raise ValueError("every calibration rollout needs at least one step")
+    if not np.isfinite(scores[np.arange(scores.shape[1])[None] < lengths[:, None]]).all():
+        raise ValueError("calibration scores contain NaN/inf")
+    T = int(lengths.max()) if length is None else int(length)
+    y = pad_with_last(jnp.asarray(scores), jnp.asarray(lengths), T)
+    perm = jax.random.permutation(jax.random.key(seed), n)
+    upper, mu, h, w = _calibrate(y, perm, jnp.asarray(alphas))
+    return Bands(alphas=alphas, upper=np.asarray(upper), mean=np.asarray(mu), width=np.asarray(h), w=np.asarray(w))
+
+
+def extend_band(band: jax.Array, length: int) -> jax.Array:
+    """A band defined for T_band steps, used for ``length`` steps: past its end, its last value."""
+    band = jnp.asarray(band)
+    idx = jnp.minimum(jnp.arange(length), band.shape[-1] - 1)
+    return band[..., idx]
+
+
+def first_flag(scores: jax.Array, mask: jax.Array, band: jax.Array) -> jax.Array:
+    """Index of the first valid step with s_t ≥ band(t), or -1 if never (rows of [N, T])."""
+    b = extend_band(band, scores.shape[-1])
+    hit = (scores >= b) & mask
+    T = scores.shape[-1]
+    first = jnp.argmax(hit, axis=-1)
+    return jnp.where(hit.any(-1), first, -1).astype(jnp.int32) if T else jnp.full(scores.shape[:-1], -1)

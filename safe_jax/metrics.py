@@ -1,0 +1,107 @@
+"""The paper's evaluation metrics (§4 "Evaluation Protocol", App. "Benchmark Details"), in jnp.
+
+* ROC-AUC of the max-so-far score at T_task, the task's minimum rollout length: LIBERO ends a
+  rollout at success, so failures are always longest and ``s_t = t`` would otherwise be a
+  perfect detector. Failure = positive class.
+* Under a CP band: TPR, TNR, balanced accuracy, T-det (first flag / rollout length; an
+  undetected failure counts as 1), for every α.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from safe_jax import conformal
+
+
+def roc_auc(scores: jax.Array, labels: jax.Array, valid: jax.Array | None = None) -> jax.Array:
+    """Area under the ROC curve (ties count ½), = the Mann–Whitney U statistic / (P·N).
+
+    Rank based, O(n log n), static shapes: ``valid`` excludes entries (for vmapped use).
+    Returns NaN if either class is empty."""
+    scores = jnp.asarray(scores, jnp.float32)
+    labels = jnp.asarray(labels)
+    valid = jnp.ones(scores.shape, bool) if valid is None else jnp.asarray(valid, bool)
+    pos = (labels == 1) & valid
+    neg = (labels == 0) & valid
+    n_pos = pos.sum()
+    n_neg = neg.sum()
+    # Ranks among valid entries only: push invalid ones to +inf, past every valid score.
+    s = jnp.where(valid, scores, jnp.inf)
+    srt = jnp.sort(s)
+    lo = jnp.searchsorted(srt, s, side="left")
+    hi = jnp.searchsorted(srt, s, side="right")
+    avg_rank = (lo + hi + 1) / 2.0  # 1-based rank, ties averaged
+    r_pos = jnp.where(pos, avg_rank, 0.0).sum()
+    u = r_pos - n_pos * (n_pos + 1) / 2.0
+    return jnp.where((n_pos > 0) & (n_neg > 0), u / (n_pos * n_neg), jnp.nan)
+
+
+def roc_curve(scores: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(FPR, TPR) at every distinct threshold, for plotting."""
+    scores = np.asarray(scores, np.float64)
+    labels = np.asarray(labels).astype(bool)
+    order = np.argsort(-scores, kind="mergesort")
+    s, y = scores[order], labels[order]
+    distinct = np.r_[np.where(np.diff(s))[0], len(s) - 1]
+    tps = np.cumsum(y)[distinct]
+    fps = np.cumsum(~y)[distinct]
+    P, N = max(y.sum(), 1), max((~y).sum(), 1)
+    return np.r_[0.0, fps / N], np.r_[0.0, tps / P]
+
+
+def task_min_lengths(lengths: np.ndarray, task_ids: np.ndarray) -> np.ndarray:
+    """Per rollout: the minimum length over all rollouts of its task (the paper's T)."""
+    lengths = np.asarray(lengths)
+    task_ids = np.asarray(task_ids)
+    out = np.empty_like(lengths)
+    for t in np.unique(task_ids):
+        sel = task_ids == t
+        out[sel] = lengths[sel].min()
+    return out
+
+
+def max_score_until(scores: jax.Array, mask: jax.Array, horizon: jax.Array | None = None) -> jax.Array:
+    """max_{t < horizon} s_t over valid steps ([N, T] → [N]); ``horizon=None`` = whole rollout."""
+    T = scores.shape[-1]
+    ok = jnp.asarray(mask, bool)
+    if horizon is not None:
+        ok = ok & (jnp.arange(T)[None, :] < jnp.asarray(horizon)[:, None])
+    return jnp.max(jnp.where(ok, scores, -jnp.inf), axis=-1)
+
+
+def auc_at_task_horizon(scores, mask, labels, horizon, valid=None):
+    """The headline: ROC-AUC of max_{t<T_task} s_t."""
+    return roc_auc(max_score_until(scores, mask, horizon), labels, valid)
+
+
+def _cp_one(scores, mask, lengths, labels, band, valid):
+    first = conformal.first_flag(scores, mask, band)
+    flagged = first >= 0
+    pos = (labels == 1) & valid
+    neg = (labels == 0) & valid
+    tp = (flagged & pos).sum()
+    tn = (~flagged & neg).sum()
+    tpr = tp / jnp.maximum(pos.sum(), 1)
+    tnr = tn / jnp.maximum(neg.sum(), 1)
+    rel = jnp.where(flagged, (first + 1) / jnp.maximum(lengths, 1), 1.0)
+    t_det = jnp.where(pos, rel, 0.0).sum() / jnp.maximum(pos.sum(), 1)
+    return {"tpr": tpr, "tnr": tnr, "fpr": 1.0 - tnr, "bal_acc": 0.5 * (tpr + tnr), "t_det": t_det}
+
+
+@jax.jit
+def cp_metrics(scores, mask, lengths, labels, bands, valid=None):
+    """TPR / TNR / FPR / bal-acc / T-det for each band row of ``bands`` [A, T_band] → dict of [A]."""
+    if valid is None:
+        valid = jnp.ones(labels.shape, bool)
+    return jax.vmap(_cp_one, in_axes=(None, None, None, None, 0, None))(
+        scores, mask, lengths, labels, bands, valid
+    )
+
+
+def mean_std(values) -> dict:
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    return {"mean": float(v.mean()) if v.size else float("nan"), "std": float(v.std()) if v.size else float("nan"), "n": int(v.size)}
