@@ -1,0 +1,25 @@
+"""The paper's Table 1 baselines as pure JAX/numpy scorers plus one evaluation harness.
+
+Public API::
+
+    from safe_jax.baselines import BASELINES, run_baselines, format_table, save_report
+    results = run_baselines(batch, seeds=(0, 1, 2), methods="all")
+    print(format_table(results))
+"""
+
+from safe_jax.baselines.harness import (
+    DEFAULT_ALPHAS,
+    add_rows,
+    evaluate_method,
+    format_table,
+    plot_cp_curves,
+    run_baselines,
+    save_report,
+    summarize,
+)
+from safe_jax.baselines.registry import BASELINE_EXTRAS, BASELINES, BY_KEY, Baseline, BaselineOptions, select
+
+__all__ = [
+    "BASELINES", "BASELINE_EXTRAS", "BY_KEY", "Baseline", "BaselineOptions", "DEFAULT_ALPHAS", "add_rows",
+    "evaluate_method", "format_table", "plot_cp_curves", "run_baselines", "save_report", "select", "summarize",
+]

@@ -1,0 +1,313 @@
+"""Evaluation harness for the baselines: the paper's protocol, per seed (= task split).
+
+For each method and seed: fit on the train split, score eval-seen and eval-unseen for every
+config of the method's grid (× cumsum × feature), select the config with the best eval-seen
+ROC-AUC of ``max_{t<T_task} s_t``, and report eval-unseen at that config. With the selected
+scores, a functional CP band is calibrated on the eval-seen successes for every α and
+evaluated on eval-unseen (TPR / TNR / bal-acc / T-det), as in the paper's Fig. 3.
+
+``run_baselines`` returns a JSON-ready dict; ``format_table`` renders it in the layout of
+Table 1 (group | method | seen | unseen, ROC-AUC × 100, mean ± std over seeds);
+``plot_cp_curves`` draws bal-acc vs T-det for every method on one figure. Other detectors
+(SAFE-MLP/LSTM) join the same table through :func:`add_rows`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from safe_jax import conformal, metrics, splits
+from safe_jax.baselines import registry
+from safe_jax.baselines.common import cumsum_scores
+from safe_jax.store import RolloutBatch
+
+DEFAULT_ALPHAS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
+CP_KEYS = ("tpr", "tnr", "fpr", "bal_acc", "t_det")
+NOT_APPLICABLE = "–"
+
+
+# ----------------------------------------------------------------------------- input
+
+
+def _as_feature_dict(batch: RolloutBatch | Mapping[str, RolloutBatch]) -> dict[str, RolloutBatch]:
+    """One batch, or several batches of the same rollouts with different features (the
+    feature/aggregation axis of the paper's grids)."""
+    if isinstance(batch, RolloutBatch):
+        return {batch.feature_name: batch}
+    batches = dict(batch)
+    if not batches:
+        raise ValueError("run_baselines needs at least one RolloutBatch")
+    ref = next(iter(batches.values()))
+    for name, b in batches.items():
+        same = (
+            b.num == ref.num
+            and np.array_equal(b.labels, ref.labels)
+            and np.array_equal(b.task_ids, ref.task_ids)
+            and np.array_equal(b.lengths, ref.lengths)
+            and (not b.keys or not ref.keys or b.keys == ref.keys)
+        )
+        if not same:
+            raise ValueError(f"feature batch {name!r} does not hold the same rollouts (keys/labels/tasks/lengths) as the first")
+    return batches
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+@jax.jit
+def _aucs(scores, mask, labels, horizon):
+    """ROC-AUC at the task horizon for a stack of candidate scores ``[G, N, T]`` -> ``[G]``."""
+    return jax.vmap(lambda s: metrics.auc_at_task_horizon(s, mask, labels, horizon))(scores)
+
+
+def _cp(seen: RolloutBatch, s_seen: np.ndarray, unseen: RolloutBatch, s_unseen: np.ndarray, alphas, seed: int):
+    """Calibrate on eval-seen successes, evaluate on eval-unseen; None if too few successes."""
+    ok = seen.labels == 0
+    if ok.sum() < 4:
+        return None
+    bands = conformal.calibrate(s_seen[ok], seen.lengths[ok], alphas, seed=seed)
+    m = metrics.cp_metrics(
+        jnp.asarray(s_unseen), jnp.asarray(unseen.mask), jnp.asarray(unseen.lengths), jnp.asarray(unseen.labels),
+        jnp.asarray(bands.upper),
+    )
+    out = {k: np.asarray(m[k]).tolist() for k in CP_KEYS}
+    out["alphas"] = [float(a) for a in bands.alphas]
+    return out
+
+
+def evaluate_method(
+    method: registry.Baseline,
+    batches: Mapping[str, RolloutBatch],
+    split: splits.Split,
+    t_task: np.ndarray,
+    alphas: Sequence[float],
+    opts: registry.BaselineOptions,
+) -> dict:
+    """One method on one split: grid search on eval-seen, report eval-unseen + CP curves."""
+    ref = next(iter(batches.values()))
+    feats = batches if method.uses_features else {ref.feature_name: ref}
+    seen_ref, unseen_ref = ref.subset(split.eval_seen), ref.subset(split.eval_unseen)
+    configs, seen_scores, unseen_scores = [], [], []
+    for fname, b in feats.items():
+        scored = method.score_grid(b.subset(split.train), [b.subset(split.eval_seen), b.subset(split.eval_unseen)], opts)
+        for cfg, (s_seen, s_unseen) in scored:
+            for cs in (False, True) if method.cumsum else (None,):
+                c = dict(cfg)
+                if len(batches) > 1 and method.uses_features:
+                    c["feature"] = fname
+                if cs is None:
+                    a, u = s_seen, s_unseen
+                else:
+                    c["cumsum"] = cs
+                    a = cumsum_scores(s_seen, seen_ref.mask) if cs else s_seen
+                    u = cumsum_scores(s_unseen, unseen_ref.mask) if cs else s_unseen
+                if not (np.isfinite(a).all() and np.isfinite(u).all()):
+                    raise FloatingPointError(f"{method.key} {c}: non-finite scores")
+                configs.append(c)
+                seen_scores.append(a)
+                unseen_scores.append(u)
+    h_seen, h_unseen = t_task[split.eval_seen], t_task[split.eval_unseen]
+    seen_auc = np.asarray(_aucs(jnp.asarray(np.stack(seen_scores)), seen_ref.mask, seen_ref.labels, h_seen))
+    best = int(np.argmax(np.where(np.isfinite(seen_auc), seen_auc, -np.inf)))
+    unseen_auc = float(
+        metrics.auc_at_task_horizon(jnp.asarray(unseen_scores[best]), unseen_ref.mask, unseen_ref.labels, h_unseen)
+    )
+    return {
+        "seed": split.seed,
+        "config": configs[best],
+        "seen_auc": float(seen_auc[best]),
+        "unseen_auc": unseen_auc,
+        "n_configs": len(configs),
+        "grid_seen_auc": [{"config": c, "auc": float(v)} for c, v in zip(configs, seen_auc)],
+        "cp": _cp(seen_ref, seen_scores[best], unseen_ref, unseen_scores[best], alphas, split.seed),
+    }
+
+
+def summarize(per_seed: Sequence[dict]) -> dict:
+    """Mean ± std over seeds of the AUCs and of the CP curves (per α)."""
+    out = {
+        "seen": metrics.mean_std([r["seen_auc"] for r in per_seed]),
+        "unseen": metrics.mean_std([r["unseen_auc"] for r in per_seed]),
+    }
+    cps = [r["cp"] for r in per_seed if r.get("cp")]
+    if cps:
+        out["cp"] = {"alphas": cps[0]["alphas"]}
+        for k in CP_KEYS:
+            v = np.asarray([c[k] for c in cps], np.float64)
+            out["cp"][k] = v.mean(0).tolist()
+            out["cp"][k + "_std"] = v.std(0).tolist()
+    return out
+
+
+def run_baselines(
+    batch: RolloutBatch | Mapping[str, RolloutBatch],
+    seeds: Sequence[int] = (0, 1, 2),
+    methods: str | Sequence[str] = "all",
+    alphas: Sequence[float] = DEFAULT_ALPHAS,
+    *,
+    options: registry.BaselineOptions = registry.BaselineOptions(),
+    log: Callable[[str], None] | None = print,
+) -> dict:
+    """Every selected baseline over every seed's task split; see the module docstring.
+
+    A method that does not apply to the data (no token stats, samples or chunk overlap)
+    gets ``{"applies": False, "reason": ...}`` and is shown as "–"."""
+    batches = _as_feature_dict(batch)
+    ref = next(iter(batches.values()))
+    ref.require_both_classes("baseline evaluation")
+    t_task = metrics.task_min_lengths(ref.lengths, ref.task_ids)
+    split_list = [splits.task_split(ref.task_ids, int(s)) for s in seeds]
+    results = {
+        "features": list(batches),
+        "seeds": [int(s) for s in seeds],
+        "alphas": [float(a) for a in alphas],
+        "splits": [s.to_json() for s in split_list],
+        "methods": {},
+    }
+    for m in registry.select(methods):
+        row = {"name": m.name, "group": m.group, "needs_samples": m.needs_samples, "grid": _jsonable(m.full_grid)}
+        reason = m.why_not(ref)
+        if reason is not None:
+            row.update(applies=False, reason=reason)
+            results["methods"][m.key] = row
+            if log:
+                log(f"{m.name}: {NOT_APPLICABLE} ({reason})")
+            continue
+        t0 = time.perf_counter()
+        per_seed = []
+        for sp in split_list:
+            sub_opts = dataclasses.replace(options, seed=options.seed + sp.seed)
+            per_seed.append(evaluate_method(m, batches, sp, t_task, alphas, sub_opts))
+        row.update(applies=True, per_seed=per_seed, seconds=time.perf_counter() - t0, **summarize(per_seed))
+        results["methods"][m.key] = row
+        if log:
+            log(f"{m.name}: seen {_pm(row['seen'])}  unseen {_pm(row['unseen'])}  ({row['seconds']:.1f} s)")
+    return results
+
+
+def add_rows(results: dict, key: str, name: str, group: str, per_seed: Sequence[dict]) -> dict:
+    """Add another detector's per-seed results (``seen_auc``, ``unseen_auc``, optional ``cp``
+    as produced by :func:`evaluate_method`) to the table, e.g. SAFE-MLP/LSTM."""
+    results["methods"][key] = {
+        "name": name, "group": group, "needs_samples": False, "applies": True, "per_seed": list(per_seed),
+        **summarize(per_seed),
+    }
+    return results
+
+
+# ----------------------------------------------------------------------------- reporting
+
+
+def _pm(ms: dict) -> str:
+    if ms is None or ms.get("n", 0) == 0 or not math.isfinite(ms["mean"]):
+        return NOT_APPLICABLE
+    return f"{100 * ms['mean']:.2f} ± {100 * ms['std']:.2f}"
+
+
+def format_table(results: dict) -> str:
+    """Markdown in the layout of Table 1: ROC-AUC × 100, mean ± std over seeds; the best mean
+    of each column in bold; inapplicable methods as "–" with the reason below the table."""
+    rows = list(results["methods"].values())
+    best = {}
+    for col in ("seen", "unseen"):
+        vals = [r[col]["mean"] for r in rows if r.get("applies") and math.isfinite(r[col]["mean"])]
+        best[col] = max(vals) if vals else None
+    lines = [
+        f"ROC-AUC (×100) of max_(t<T_task) s_t, mean ± std over seeds {results.get('seeds')}; "
+        "config selected on eval-seen.",
+        "",
+        "| Group | Method | Seen | Unseen |",
+        "|---|---|---|---|",
+    ]
+    notes, last_group = [], None
+    for r in rows:
+        group = r["group"] if r["group"] != last_group else ""
+        last_group = r["group"]
+        cells = []
+        for col in ("seen", "unseen"):
+            if not r.get("applies"):
+                cells.append(NOT_APPLICABLE)
+                continue
+            s = _pm(r[col])
+            cells.append(f"**{s}**" if best[col] is not None and r[col]["mean"] == best[col] else s)
+        name = r["name"] + (" †" if r.get("needs_samples") else "")
+        lines.append(f"| {group} | {name} | {cells[0]} | {cells[1]} |")
+        if not r.get("applies"):
+            notes.append(f"- {r['name']}: {r.get('reason', 'not applicable')}")
+    lines.append("")
+    lines.append("† needs K sampled action chunks per policy call.")
+    if notes:
+        lines += ["", "Not applicable to this data:", *notes]
+    return "\n".join(lines) + "\n"
+
+
+def plot_cp_curves(results: dict, path: str | Path, title: str = "eval-unseen, functional CP over α") -> Path:
+    """bal-acc vs T-det (mean over seeds, one point per α) for every method on one PNG;
+    methods that need sampled chunks in gray, as in the paper."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 5))
+    colored = [r for r in results["methods"].values() if r.get("cp") and not r.get("needs_samples")]
+    cmap = plt.get_cmap("tab20", max(len(colored), 1))
+    ci = 0
+    for r in results["methods"].values():
+        cp = r.get("cp")
+        if not cp:
+            continue
+        if r.get("needs_samples"):
+            kw = {"color": "0.6", "linestyle": "--"}
+        else:
+            kw = {"color": cmap(ci)}
+            ci += 1
+        ax.plot(cp["t_det"], cp["bal_acc"], marker="o", markersize=3, label=r["name"], **kw)
+    ax.set_xlabel("T-det (relative detection time, lower is earlier)")
+    ax.set_ylabel("balanced accuracy")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2, loc="lower right")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, (np.floating, float)):
+        f = float(o)
+        return f if math.isfinite(f) else None
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, np.ndarray):
+        return _jsonable(o.tolist())
+    return o
+
+
+def save_report(results: dict, out_dir: str | Path) -> dict[str, Path]:
+    """``results.json`` (NaN as null), ``table.md`` and ``cp_curves.png`` under ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out / "results.json", "table": out / "table.md", "plot": out / "cp_curves.png"}
+    paths["json"].write_text(json.dumps(_jsonable(results), indent=1, allow_nan=False))
+    paths["table"].write_text(format_table(results))
+    plot_cp_curves(results, paths["plot"])
+    return paths

@@ -1,0 +1,259 @@
+"""Every baseline of the paper's Table 1, with its hyperparameter grid (App. tables 5–7).
+
+A :class:`Baseline` adapts one scorer to :class:`safe_jax.store.RolloutBatch` input:
+``score_grid(train, evals, opts)`` fits on the train split once and returns, for every config
+of its own grid, the per-step scores ``[N_e, T]`` of each eval split. The harness adds the
+``cumsum`` axis (for every method but the learned ones, as in the paper) and the feature axis
+(when several aggregated features are given). ``why_not(batch)`` says why a method cannot run
+on a batch (no token stats, no samples, no chunk overlap), or None if it can.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from collections.abc import Callable, Mapping, Sequence
+
+import numpy as np
+
+from safe_jax.baselines import action_consistency as ac
+from safe_jax.baselines import embedding as emb
+from safe_jax.baselines import learned_ood as ood
+from safe_jax.baselines import sample_consistency as sc
+from safe_jax.baselines import token_uncertainty as tu
+from safe_jax.baselines.common import DEFAULT_CHUNK, compact, concat_evals, scatter, split_scatter, step_side
+from safe_jax.store import RolloutBatch
+
+TOKEN_LOGPROB, TOKEN_ENTROPY, TOKEN_MASK = "token/logprob", "token/entropy", "token/mask"
+SAMPLES, ACTIONS = "samples/actions", "actions"
+BASELINE_EXTRAS = (TOKEN_LOGPROB, TOKEN_ENTROPY, TOKEN_MASK, SAMPLES, ACTIONS)
+
+KNN_KS = (1, 5, 10)
+PCA_DIMS = (32, 64, 128)
+PCA_CLUSTERS = (16, 32, 64)
+CLUSTER_DELTAS = (0.01, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+# Not grid-searched in the paper (it fixes FAIL-Detect's settings); two rates, trained in one
+# vmapped run, guard against a rate that does not suit a new feature scale.
+OOD_LRS = (1e-3, 1e-4)
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineOptions:
+    """Settings that are not hyperparameters of the methods (compute, training length)."""
+
+    chunk: int = DEFAULT_CHUNK
+    kmeans_iters: int = 50
+    ood: ood.OODConfig = ood.OODConfig()
+    seed: int = 0
+
+
+Scored = list[tuple[dict, list[np.ndarray]]]  # [(config, [scores per eval split])]
+
+
+@dataclasses.dataclass(frozen=True)
+class Baseline:
+    key: str
+    name: str  # the row label of Table 1
+    group: str  # the row group of Table 1
+    grid: Mapping[str, tuple]  # the method's own grid (cumsum and feature are added by the harness)
+    cumsum: bool  # whether cumsum ∈ {True, False} is searched
+    uses_features: bool  # scores the aggregated VLA feature (so a feature grid applies)
+    needs_samples: bool  # requires K sampled action chunks (gray in the paper's plots)
+    why_not: Callable[[RolloutBatch], str | None]
+    score_grid: Callable[[RolloutBatch, Sequence[RolloutBatch], BaselineOptions], Scored]
+
+    def applies(self, batch: RolloutBatch) -> bool:
+        return self.why_not(batch) is None
+
+    @property
+    def full_grid(self) -> dict[str, tuple]:
+        g = dict(self.grid)
+        if self.cumsum:
+            g["cumsum"] = (True, False)
+        return g
+
+
+# ----------------------------------------------------------------------------- applicability
+
+
+def _needs_features(batch: RolloutBatch) -> str | None:
+    if batch.features.ndim != 3 or batch.features.shape[-1] == 0:
+        return f"no step features (features shape {batch.features.shape})"
+    return None
+
+
+def _needs_tokens(batch: RolloutBatch) -> str | None:
+    missing = [k for k in (TOKEN_LOGPROB, TOKEN_ENTROPY) if k not in batch.extras]
+    return f"no per-token stats ({', '.join(missing)} not loaded; the policy emits no tokens?)" if missing else None
+
+
+def _needs_samples(batch: RolloutBatch) -> str | None:
+    s = batch.extras.get(SAMPLES)
+    if s is None:
+        return f"no sampled action chunks ({SAMPLES} not loaded)"
+    if s.ndim != 5 or s.shape[2] < 2:
+        return f"{SAMPLES} must be [N, T, K>=2, H, a], got {s.shape}"
+    return None
+
+
+def _needs_grouped_samples(batch: RolloutBatch) -> str | None:
+    r = _needs_samples(batch)
+    if r is None and batch.extras[SAMPLES].shape[-1] != sc.GROUPED_ACTION_DIM:
+        r = f"action groups need {sc.GROUPED_ACTION_DIM}-D actions, got {batch.extras[SAMPLES].shape[-1]}"
+    return r
+
+
+def _needs_overlap(key: str):
+    def why(batch: RolloutBatch) -> str | None:
+        a = batch.extras.get(key)
+        if a is None:
+            return f"no {key} loaded"
+        if key == SAMPLES and (a.ndim != 5 or a.shape[2] < 2):
+            return f"{SAMPLES} must be [N, T, K>=2, H, a], got {a.shape}"
+        if key == ACTIONS and a.ndim != 4:
+            return f"{ACTIONS} must be [N, T, H, a], got {a.shape}"
+        if batch.env_steps is None:
+            return "no env_steps: the chunk overlap is unknown"
+        if not ac.has_overlap(a.shape[-2], batch.env_steps, batch.mask):
+            return f"consecutive chunks do not overlap (horizon {a.shape[-2]} <= replanning stride)"
+        return None
+
+    return why
+
+
+# ----------------------------------------------------------------------------- adapters
+
+
+def _per_step_eval(fn, key: str):
+    """Adapter for training-free scorers of one extra array, compacted per valid step."""
+
+    def score(train, evals, opts):
+        del train, opts
+        x, cuts = concat_evals([e.extras[key] for e in evals], [e.mask for e in evals])
+        out = fn(x)  # {config-tuple: [M]}
+        return [(dict(cfg), split_scatter(v, cuts, [e.mask for e in evals])) for cfg, v in out.items()]
+
+    return score
+
+
+def _token_score(stat: str):
+    def score(train, evals, opts):
+        del train, opts
+        res = []
+        for e in evals:
+            tm = e.extras.get(TOKEN_MASK)
+            res.append(tu.token_uncertainty_scores(e.extras[TOKEN_LOGPROB], e.extras[TOKEN_ENTROPY], tm, e.mask)[stat])
+        return [({}, res)]
+
+    return score
+
+
+def _train_steps(train: RolloutBatch) -> tuple[np.ndarray, np.ndarray]:
+    train.require_both_classes("an embedding baseline's train split")
+    return compact(train.features, train.mask), step_side(train.labels, train.mask)
+
+
+def _feature_scorer(grid_fn):
+    """Adapter for feature scorers ``grid_fn(train_x, side, eval_x, opts) -> [(cfg, [M])]``."""
+
+    def score(train, evals, opts):
+        tx, side = _train_steps(train)
+        ex, cuts = concat_evals([e.features for e in evals], [e.mask for e in evals])
+        masks = [e.mask for e in evals]
+        return [(cfg, split_scatter(v, cuts, masks)) for cfg, v in grid_fn(tx, side, ex, opts)]
+
+    return score
+
+
+def _mahalanobis(tx, side, ex, opts):
+    return [({}, emb.mahalanobis_scores(tx, side, ex, chunk=opts.chunk))]
+
+
+def _knn(metric):
+    def fn(tx, side, ex, opts):
+        s = emb.knn_scores(tx, side, ex, KNN_KS, metric=metric, chunk=opts.chunk)
+        return [({"k": k}, s[i]) for i, k in enumerate(KNN_KS)]
+
+    return fn
+
+
+def _pca_kmeans(tx, side, ex, opts):
+    d = tx.shape[1]
+    # a PCA dim above the feature dim is that dim: dedupe so each distinct config runs once
+    grid = sorted({(min(dim, d), c) for dim, c in itertools.product(PCA_DIMS, PCA_CLUSTERS)})
+    s = emb.pca_kmeans_scores(tx, side, ex, grid, seed=opts.seed, iters=opts.kmeans_iters, chunk=opts.chunk)
+    return [({"dim": dim, "clusters": c}, s[i]) for i, (dim, c) in enumerate(grid)]
+
+
+def _learned(method):
+    def fn(tx, side, ex, opts):
+        s = ood.learned_ood_scores(method, tx, side, ex, OOD_LRS, dataclasses.replace(opts.ood, seed=opts.seed), chunk=opts.chunk)
+        return [({"lr": lr}, s[i]) for i, lr in enumerate(OOD_LRS)]
+
+    return fn
+
+
+def _total_var(group):
+    return _per_step_eval(lambda s: {(): sc.total_variation(s, group)}, SAMPLES)
+
+
+_cluster_entropy = _per_step_eval(
+    lambda s: {(("delta", d),): v for d, v in zip(CLUSTER_DELTAS, sc.cluster_entropy(s, CLUSTER_DELTAS))}, SAMPLES
+)
+
+
+def _stac(train, evals, opts):
+    del train, opts
+    return [({}, [ac.stac_scores(e.extras[SAMPLES], e.env_steps, e.mask) * e.mask for e in evals])]
+
+
+def _stac_single(train, evals, opts):
+    del train, opts
+    return [({}, [ac.stac_single_scores(e.extras[ACTIONS], e.env_steps, e.mask) * e.mask for e in evals])]
+
+
+# ----------------------------------------------------------------------------- the registry
+
+_TOKEN = "Token Unc."
+_EMB = "Embed. Distr."
+_SAMPLE = "Sample Consist."
+_ACTION = "Action Consist."
+
+BASELINES: tuple[Baseline, ...] = (
+    Baseline("max_prob", "Max prob.", _TOKEN, {}, True, False, False, _needs_tokens, _token_score("max_prob")),
+    Baseline("avg_prob", "Avg prob.", _TOKEN, {}, True, False, False, _needs_tokens, _token_score("avg_prob")),
+    Baseline("max_entropy", "Max entropy", _TOKEN, {}, True, False, False, _needs_tokens, _token_score("max_entropy")),
+    Baseline("avg_entropy", "Avg entropy", _TOKEN, {}, True, False, False, _needs_tokens, _token_score("avg_entropy")),
+    Baseline("mahalanobis", "Mahalanobis dist.", _EMB, {}, True, True, False, _needs_features, _feature_scorer(_mahalanobis)),
+    Baseline("knn_euclidean", "Euclidean dist. k-NN", _EMB, {"k": KNN_KS}, True, True, False, _needs_features,
+             _feature_scorer(_knn("euclidean"))),
+    Baseline("knn_cosine", "Cosine dist. k-NN", _EMB, {"k": KNN_KS}, True, True, False, _needs_features,
+             _feature_scorer(_knn("cosine"))),
+    Baseline("pca_kmeans", "PCA-KMeans", _EMB, {"dim": PCA_DIMS, "clusters": PCA_CLUSTERS}, True, True, False,
+             _needs_features, _feature_scorer(_pca_kmeans)),
+    Baseline("rnd", "RND", _EMB, {"lr": OOD_LRS}, False, True, False, _needs_features, _feature_scorer(_learned("rnd"))),
+    Baseline("logpzo", "LogpZO", _EMB, {"lr": OOD_LRS}, False, True, False, _needs_features,
+             _feature_scorer(_learned("logpzo"))),
+    Baseline("action_var", "Action total var.", _SAMPLE, {}, True, False, True, _needs_samples, _total_var("action")),
+    Baseline("trans_var", "Trans. total var.", _SAMPLE, {}, True, False, True, _needs_grouped_samples, _total_var("trans")),
+    Baseline("rot_var", "Rot. total var.", _SAMPLE, {}, True, False, True, _needs_grouped_samples, _total_var("rot")),
+    Baseline("gripper_var", "Gripper total var.", _SAMPLE, {}, True, False, True, _needs_grouped_samples,
+             _total_var("gripper")),
+    Baseline("cluster_entropy", "Cluster entropy", _SAMPLE, {"delta": CLUSTER_DELTAS}, True, False, True,
+             _needs_samples, _cluster_entropy),
+    Baseline("stac", "STAC", _ACTION, {}, True, False, True, _needs_overlap(SAMPLES), _stac),
+    Baseline("stac_single", "STAC-Single", _ACTION, {}, True, False, False, _needs_overlap(ACTIONS), _stac_single),
+)
+BY_KEY = {b.key: b for b in BASELINES}
+
+
+def select(methods: str | Sequence[str] = "all") -> tuple[Baseline, ...]:
+    """Baselines by key (``"all"``, a comma-separated string, or a sequence of keys)."""
+    if isinstance(methods, str):
+        if methods == "all":
+            return BASELINES
+        methods = [m.strip() for m in methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in BY_KEY]
+    if unknown:
+        raise ValueError(f"unknown baseline(s) {unknown}; known: {list(BY_KEY)}")
+    return tuple(BY_KEY[m] for m in methods)
