@@ -1,0 +1,217 @@
+"""The policies the collector can drive: anything with ``infer(obs: dict) -> dict``.
+
+- :class:`WebsocketPolicy`: an openpi policy server (``ws://host:port``), connected with a bounded
+  number of retries and a per-call timeout, and reconnected after the server drops a connection
+  (openpi's server replies to an exception with its traceback and closes the socket).
+- an openpi ``Policy`` loaded in-process from ``--policy.config`` / ``--policy.dir``.
+- :class:`RandomPolicy` / ``zero``: cheap stand-ins that emit fake ``safe/feature/...`` keys, so
+  the collection loop, the store and the CLI are testable without a model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import time
+from typing import Annotated, Any, Protocol
+
+import numpy as np
+import tyro
+
+
+class Policy(Protocol):
+    def infer(self, obs: dict) -> dict: ...
+
+
+class PolicyError(RuntimeError):
+    """One request failed (the server replied with an error, or dropped the connection)."""
+
+
+class PolicyUnreachable(RuntimeError):
+    """The policy server could not be reached within the configured retries."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicySpec:
+    """Which policy to run. ``--policy ws://host:port`` (a server), ``--policy random`` /
+    ``--policy zero`` (no model, fake features: for tests), or ``--policy.config NAME
+    --policy.dir CHECKPOINT`` (an openpi policy loaded in this process)."""
+
+    url: Annotated[str, tyro.conf.arg(aliases=("--policy",))] = "ws://127.0.0.1:8000"
+    # openpi training config name (e.g. pi0_libero) and checkpoint directory, for in-process use.
+    config: str | None = None
+    dir: str | None = None
+    # Connecting: attempts x (open timeout + backoff) bounds the wait for an absent server.
+    connect_attempts: int = 5
+    connect_timeout_s: float = 10.0
+    retry_backoff_s: float = 2.0
+    # A single inference call that takes longer than this is a failed request.
+    infer_timeout_s: float = 300.0
+
+    def describe(self) -> str:
+        if self.config or self.dir:
+            return f"in-process openpi config={self.config} dir={self.dir}"
+        return self.url
+
+
+def make_policy(spec: PolicySpec) -> Policy:
+    if spec.config or spec.dir:
+        if not (spec.config and spec.dir):
+            raise ValueError("an in-process policy needs both --policy.config and --policy.dir")
+        return _load_openpi_policy(spec.config, spec.dir)
+    url = spec.url
+    if url.startswith(("ws://", "wss://")):
+        return WebsocketPolicy(
+            url,
+            attempts=spec.connect_attempts,
+            open_timeout_s=spec.connect_timeout_s,
+            backoff_s=spec.retry_backoff_s,
+            infer_timeout_s=spec.infer_timeout_s,
+        )
+    if url in ("random", "zero"):
+        return RandomPolicy(zero=url == "zero")
+    raise ValueError(
+        f"unknown policy {url!r}: use ws://host:port, 'random', 'zero', or --policy.config/--policy.dir"
+    )
+
+
+def _load_openpi_policy(config_name: str, checkpoint_dir: str) -> Policy:
+    from openpi.policies import policy_config
+    from openpi.training import config as openpi_config
+
+    try:
+        cfg = openpi_config.get_config(config_name)
+    except ValueError as e:
+        raise ValueError(f"unknown openpi config {config_name!r}: {e}") from None
+    return policy_config.create_trained_policy(cfg, checkpoint_dir)
+
+
+# ----------------------------------------------------------------------------- websocket
+
+
+class WebsocketPolicy:
+    """An openpi websocket policy server, with bounded connection retries and reconnection."""
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        attempts: int = 5,
+        open_timeout_s: float = 10.0,
+        backoff_s: float = 2.0,
+        infer_timeout_s: float = 300.0,
+    ):
+        from openpi_client import msgpack_numpy
+
+        if attempts < 1:
+            raise ValueError(f"connect attempts must be >= 1, got {attempts}")
+        self.url = url
+        self._attempts = attempts
+        self._open_timeout_s = open_timeout_s
+        self._backoff_s = backoff_s
+        self._infer_timeout_s = infer_timeout_s
+        self._msgpack = msgpack_numpy
+        self._packer = msgpack_numpy.Packer()
+        self._ws = None
+        self.metadata: dict = {}
+        self._connect()
+
+    def _connect(self) -> None:
+        import websockets.sync.client
+
+        last: Exception | None = None
+        for attempt in range(self._attempts):
+            if attempt:
+                time.sleep(self._backoff_s * attempt)
+            try:
+                ws = websockets.sync.client.connect(
+                    self.url, compression=None, max_size=None, open_timeout=self._open_timeout_s
+                )
+                self.metadata = self._msgpack.unpackb(ws.recv(timeout=self._open_timeout_s))
+                self._ws = ws
+                return
+            except (OSError, TimeoutError, EOFError) as e:
+                last = e
+            except Exception as e:  # websockets' InvalidURI / InvalidHandshake / ConnectionClosed
+                last = e
+                if type(e).__name__ == "InvalidURI":
+                    break
+        raise PolicyUnreachable(
+            f"could not connect to the policy server at {self.url} after {self._attempts} attempt(s) "
+            f"({type(last).__name__}: {last}); is it running (e.g. `python -m openpi_hooks.serve ...`)?"
+        )
+
+    def infer(self, obs: dict) -> dict:
+        if self._ws is None:
+            self._connect()
+        try:
+            self._ws.send(self._packer.pack(obs))
+            reply = self._ws.recv(timeout=self._infer_timeout_s)
+        except TimeoutError:
+            self.close()
+            raise PolicyError(f"the server at {self.url} did not answer within {self._infer_timeout_s} s") from None
+        except Exception as e:  # ConnectionClosed and friends: reconnect on the next call
+            self.close()
+            raise PolicyError(f"connection to {self.url} lost ({type(e).__name__}: {e})") from None
+        if isinstance(reply, str):
+            # openpi's server sends its traceback as text, then closes the connection.
+            self.close()
+            raise PolicyError(f"the server reported an error:\n{reply.strip()}")
+        return self._msgpack.unpackb(reply)
+
+    def close(self) -> None:
+        ws, self._ws = self._ws, None
+        if ws is not None:
+            try:
+                ws.close()
+            except Exception:
+                pass
+
+
+# ----------------------------------------------------------------------------- stand-ins
+
+
+def _stable_seed(text: str) -> int:
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
+
+
+class RandomPolicy:
+    """Random (or all-zero) action chunks plus fake features computed from the request.
+
+    Deterministic per ``safe/episode_id`` prefix (the part before the attempt suffix), so a
+    resumed collection reproduces an uninterrupted one exactly. The fake features are real
+    functions of the observation (state and image statistics), so they change along an episode.
+    """
+
+    FEATURE = "test/obs_stats:raw"
+
+    def __init__(self, *, zero: bool = False, action_horizon: int = 10, action_dim: int = 7, scale: float = 0.5):
+        self.zero = zero
+        self.action_horizon = action_horizon
+        self.action_dim = action_dim
+        self.scale = scale
+        self._rng = np.random.default_rng(0)
+        self._episode = None
+        self.calls = 0
+
+    def infer(self, obs: dict) -> dict:
+        self.calls += 1
+        episode = str(obs.get("safe/episode_id", "")).split("#")[0]
+        if episode != self._episode:
+            self._episode = episode
+            self._rng = np.random.default_rng(_stable_seed(episode))
+        H, a = self.action_horizon, self.action_dim
+        if self.zero:
+            actions = np.zeros((H, a), np.float32)
+            actions[:, -1] = -1.0
+        else:
+            actions = self._rng.uniform(-self.scale, self.scale, (H, a)).astype(np.float32)
+            actions[:, -1] = np.where(self._rng.random(H) < 0.5, -1.0, 1.0)
+        reply: dict[str, Any] = {"actions": actions}
+        if obs.get("safe/return_features"):
+            state = np.asarray(obs["observation/state"], np.float32)
+            img = np.asarray(obs["observation/image"], np.float32) / 255.0
+            wrist = np.asarray(obs["observation/wrist_image"], np.float32) / 255.0
+            stats = np.array([img.mean(), img.std(), wrist.mean(), wrist.std()], np.float32)
+            reply[f"safe/feature/{self.FEATURE}"] = np.concatenate([state, stats])
+        return reply
