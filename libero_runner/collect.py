@@ -72,6 +72,8 @@ class CollectArgs:
     """Render the cameras on every step, like openpi's example (slower; same observations)."""
     sim: Literal["libero", "fake"] = "libero"
     """'fake': a deterministic stand-in simulator, for testing the collector without MuJoCo."""
+    sim_step_delay_s: float = 0.0
+    """Fake sim only: seconds per step (makes interrupt tests deterministic)."""
     quiet: bool = False
 
 
@@ -168,7 +170,7 @@ def make_env(args: CollectArgs, task: suites.TaskInfo):
     if args.sim == "fake":
         from libero_runner.fake_sim import FakeEnv
 
-        return FakeEnv(task, seed=args.seed, resolution=args.resolution)
+        return FakeEnv(task, seed=args.seed, resolution=args.resolution, step_delay_s=args.sim_step_delay_s)
     from libero_runner.env import LiberoEnv
 
     return LiberoEnv(task, seed=args.seed, resolution=args.resolution, render_every_step=args.render_every_step)
