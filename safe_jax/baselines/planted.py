@@ -19,6 +19,8 @@ import numpy as np
 
 from safe_jax.store import RolloutBatch
 
+SIGNALS = ("features", "tokens", "samples", "chunks")
+
 
 def planted_batch(
     *,
@@ -34,8 +36,13 @@ def planted_batch(
     action_dim: int = 7,
     fail_rate: float = 0.4,
     signal: float = 1.0,
+    plant: tuple[str, ...] = SIGNALS,
     seed: int = 0,
 ) -> RolloutBatch:
+    """``plant`` picks which of :data:`SIGNALS` carry the label (the others are label-free)."""
+    unknown = set(plant) - set(SIGNALS)
+    if unknown:
+        raise ValueError(f"unknown planted signals {sorted(unknown)}; expected a subset of {SIGNALS}")
     rng = np.random.default_rng(seed)
     n = n_tasks * per_task
     task_ids = np.repeat(np.arange(n_tasks), per_task).astype(np.int32)
@@ -47,13 +54,19 @@ def planted_batch(
     lengths = rng.integers(t_min, t_max + 1, size=n).astype(np.int32)
     T = int(lengths.max())
     mask = np.arange(T)[None] < lengths[:, None]
-    y = labels[:, None, None].astype(np.float32)
+    lab = labels.astype(np.float32)
+
+    def on(name):  # the label where this signal is planted, else zeros
+        return lab if name in plant else np.zeros_like(lab)
+
+    y = on("features")[:, None, None]
 
     fail_dir = rng.normal(size=dim)
     fail_dir /= np.linalg.norm(fail_dir)
     task_off = rng.normal(size=(n_tasks, dim)) * 1.5
     feats = task_off[task_ids][:, None] + rng.normal(size=(n, T, dim)) + 2.0 * signal * y * fail_dir
 
+    y = on("tokens")[:, None, None]
     logprob = -np.abs(rng.normal(size=(n, T, n_tokens))) * (1.0 + signal * y)
     entropy = np.abs(rng.normal(size=(n, T, n_tokens))) * (1.0 + signal * y)
     token_mask = np.ones((n, T, n_tokens), bool)
@@ -66,9 +79,10 @@ def planted_batch(
     traj = 0.5 * np.sin(np.arange(total)[None, :, None] / 15.0 + phase)  # [n, total, a]
     idx = env_steps[:, :, None] + np.arange(horizon)[None, None]  # [n, T, H]
     base = np.take_along_axis(traj[:, None], idx[..., None], axis=2)  # [n, T, H, a]
-    jitter = rng.normal(size=(n, T, 1, action_dim)) * 0.05 * (1.0 + 3.0 * signal * y[..., None])
+    y = on("chunks")[:, None, None, None]
+    jitter = rng.normal(size=(n, T, 1, action_dim)) * 0.05 * (1.0 + 3.0 * signal * y)
     mean_chunk = base + jitter
-    sigma = 0.05 * (1.0 + signal * labels)[:, None, None, None, None]
+    sigma = 0.05 * (1.0 + signal * on("samples"))[:, None, None, None, None]
     samples = mean_chunk[:, :, None] + rng.normal(size=(n, T, n_samples, horizon, action_dim)) * sigma
     actions = samples[:, :, 0]
 

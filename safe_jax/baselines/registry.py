@@ -21,7 +21,7 @@ from safe_jax.baselines import embedding as emb
 from safe_jax.baselines import learned_ood as ood
 from safe_jax.baselines import sample_consistency as sc
 from safe_jax.baselines import token_uncertainty as tu
-from safe_jax.baselines.common import DEFAULT_CHUNK, compact, concat_evals, scatter, split_scatter, step_side
+from safe_jax.baselines.common import DEFAULT_CHUNK, compact, concat_evals, split_scatter, step_side
 from safe_jax.store import RolloutBatch
 
 TOKEN_LOGPROB, TOKEN_ENTROPY, TOKEN_MASK = "token/logprob", "token/entropy", "token/mask"
@@ -179,8 +179,10 @@ def _knn(metric):
 
 def _pca_kmeans(tx, side, ex, opts):
     d = tx.shape[1]
-    # a PCA dim above the feature dim is that dim: dedupe so each distinct config runs once
-    grid = sorted({(min(dim, d), c) for dim, c in itertools.product(PCA_DIMS, PCA_CLUSTERS)})
+    n_min = int(np.bincount(side, minlength=2).min())
+    # a PCA dim above the feature dim is that dim, and more clusters than a side has steps is
+    # that many: clip, then dedupe so each distinct config runs once
+    grid = sorted({(min(dim, d), min(c, n_min)) for dim, c in itertools.product(PCA_DIMS, PCA_CLUSTERS)})
     s = emb.pca_kmeans_scores(tx, side, ex, grid, seed=opts.seed, iters=opts.kmeans_iters, chunk=opts.chunk)
     return [({"dim": dim, "clusters": c}, s[i]) for i, (dim, c) in enumerate(grid)]
 
