@@ -34,8 +34,9 @@ class PolicyUnreachable(RuntimeError):
 @dataclasses.dataclass(frozen=True)
 class PolicySpec:
     """Which policy to run. ``--policy ws://host:port`` (a server), ``--policy random`` /
-    ``--policy zero`` (no model, fake features: for tests), or ``--policy.config NAME
-    --policy.dir CHECKPOINT`` (an openpi policy loaded in this process)."""
+    ``--policy zero`` (no model, fake features: for tests), ``--policy tiny:pi0`` (a random-weight
+    openpi model, in-process), or ``--policy.config NAME --policy.dir CHECKPOINT`` (an openpi
+    policy loaded in this process)."""
 
     url: Annotated[str, tyro.conf.arg(aliases=("--policy",))] = "ws://127.0.0.1:8000"
     # openpi training config name (e.g. pi0_libero) and checkpoint directory, for in-process use.
@@ -70,8 +71,13 @@ def make_policy(spec: PolicySpec) -> Policy:
         )
     if url in ("random", "zero"):
         return RandomPolicy(zero=url == "zero")
+    if url.startswith("tiny:"):  # a random-weight openpi model of the real classes, in-process
+        from openpi_hooks import tiny
+
+        return tiny.make_tiny_libero_policy(url[len("tiny:"):])
     raise ValueError(
-        f"unknown policy {url!r}: use ws://host:port, 'random', 'zero', or --policy.config/--policy.dir"
+        f"unknown policy {url!r}: use ws://host:port, 'random', 'zero', 'tiny:pi0', 'tiny:pi0_fast', "
+        "or --policy.config/--policy.dir"
     )
 
 
