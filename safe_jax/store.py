@@ -192,6 +192,11 @@ def read_episode(path: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
     if "__meta__" not in arrays:
         raise StoreError(f"episode file {path} has no '__meta__' record")
     meta = json.loads(str(arrays.pop("__meta__")))
+    # Fill what a foreign writer (numpy + json only) may have left out; the arrays are the truth.
+    meta.setdefault("key", Path(path).stem)
+    meta.setdefault("features", sorted(k[len(FEATURE_PREFIX):] for k in arrays if k.startswith(FEATURE_PREFIX)))
+    if "env_step" in arrays:
+        meta.setdefault("num_steps", int(arrays["env_step"].shape[0]))
     return meta, arrays
 
 

@@ -1,0 +1,178 @@
+"""Rollout store: round trip, atomicity/resume, and every bad input's error."""
+
+import json
+
+import numpy as np
+import pytest
+
+from safe_jax import store as S
+
+
+def _episode(task=0, ep=0, T=5, d=4, success=True, feat="f:token=mean"):
+    rng = np.random.default_rng(task * 100 + ep)
+    meta = dict(task_id=task, task_name=f"t{task}", instruction="do it", episode_index=ep,
+                init_state_index=ep, success=success, seed=7, policy={"name": "test"})
+    arrays = {"env_step": np.arange(T) * 5, "actions": rng.normal(size=(T, 3, 7)).astype(np.float32),
+              f"feature/{feat}": rng.normal(size=(T, d)).astype(np.float32)}
+    return meta, arrays
+
+
+def test_round_trip_pads_and_labels(tmp_path):
+    w = S.RolloutWriter(tmp_path)
+    w.write_episode(*_episode(0, 0, T=5, success=True))
+    w.write_episode(*_episode(1, 3, T=8, success=False))
+    b = S.load_rollouts(tmp_path, extras=("actions",))
+    assert b.features.shape == (2, 8, 4)
+    assert b.lengths.tolist() == [5, 8]
+    assert b.labels.tolist() == [0, 1]  # 1 = failure
+    assert b.task_ids.tolist() == [0, 1]
+    assert b.mask.sum() == 13 and not b.mask[0, 5:].any()
+    assert np.all(b.features[0, 5:] == 0)
+    _, arrays = _episode(1, 3, T=8)
+    np.testing.assert_array_equal(b.features[1], arrays["feature/f:token=mean"])
+    assert b.extras["actions"].shape == (2, 8, 3, 7)
+    assert set(w.done_keys()) == {"task000_ep0000", "task001_ep0003"}
+    assert not list(tmp_path.rglob("*.tmp")), "no temp files may survive a successful write"
+
+
+def test_torn_manifest_line_and_lost_line_are_recovered(tmp_path):
+    w = S.RolloutWriter(tmp_path)
+    w.write_episode(*_episode(0, 0))
+    w.write_episode(*_episode(0, 1))
+    lines = (tmp_path / S.MANIFEST).read_text().splitlines()
+    # a writer killed mid-append leaves a torn last line, and lost the second line entirely
+    (tmp_path / S.MANIFEST).write_text(lines[0] + "\n" + lines[1][:17])
+    recs = S.read_manifest(tmp_path)
+    assert [r["key"] for r in recs] == ["task000_ep0000", "task000_ep0001"]
+
+
+def test_listed_but_missing_file_is_not_an_episode(tmp_path):
+    w = S.RolloutWriter(tmp_path)
+    w.write_episode(*_episode(0, 0))
+    w.write_episode(*_episode(0, 1))
+    (tmp_path / "episodes" / "task000_ep0001.npz").unlink()
+    assert [r["key"] for r in S.read_manifest(tmp_path)] == ["task000_ep0000"]
+
+
+def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
+    w = S.RolloutWriter(tmp_path)
+
+    def boom(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(S.np, "savez_compressed", boom)
+    with pytest.raises(S.StoreError, match="No space left"):
+        w.write_episode(*_episode(0, 0))
+    assert not list((tmp_path / "episodes").iterdir())
+    assert not (tmp_path / S.MANIFEST).exists()
+
+
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda m, a: m.pop("success"), "missing"),
+        (lambda m, a: a.pop("actions"), "at least"),
+        (lambda m, a: a.__setitem__("actions", np.zeros((4, 3, 7))), "leading axis"),
+        (lambda m, a: a.__setitem__("feature/f:token=mean", np.zeros((5, 2, 2))), r"\[T, d\]"),
+        (lambda m, a: m.__setitem__("key", "bad key!"), "may contain only"),
+    ],
+)
+def test_bad_episode_is_refused(tmp_path, mutate, match):
+    meta, arrays = _episode()
+    mutate(meta, arrays)
+    with pytest.raises(S.StoreError, match=match):
+        S.RolloutWriter(tmp_path).write_episode(meta, arrays)
+
+
+def test_loader_errors(tmp_path):
+    with pytest.raises(S.StoreError, match="not a rollout store"):
+        S.load_rollouts(tmp_path / "nope")
+    S.RolloutWriter(tmp_path / "empty")
+    with pytest.raises(S.StoreError, match="no"):
+        S.load_rollouts(tmp_path / "empty")
+
+    w = S.RolloutWriter(tmp_path / "a")
+    w.write_episode(*_episode(0, 0, d=4))
+    w.write_episode(*_episode(0, 1, d=6))
+    with pytest.raises(S.StoreError, match="dim 6"):
+        S.load_rollouts(tmp_path / "a")
+    with pytest.raises(S.StoreError, match="not in every episode"):
+        S.load_rollouts(tmp_path / "a", "other:token=last")
+    with pytest.raises(S.StoreError, match="no array"):
+        S.load_rollouts(tmp_path / "a", "f:token=mean", extras=("token/logprob",))
+
+    w = S.RolloutWriter(tmp_path / "nan")
+    meta, arrays = _episode(0, 0)
+    arrays["feature/f:token=mean"][2, 1] = np.nan
+    w.write_episode(meta, arrays)
+    with pytest.raises(S.StoreError, match="NaN/inf .*step 2"):
+        S.load_rollouts(tmp_path / "nan")
+
+    w = S.RolloutWriter(tmp_path / "two")
+    meta, arrays = _episode(0, 0)
+    arrays["feature/g:token=last"] = arrays["feature/f:token=mean"]
+    w.write_episode(meta, arrays)
+    with pytest.raises(S.StoreError, match="choose one"):
+        S.load_rollouts(tmp_path / "two")
+
+
+def test_one_class_only_is_refused_where_both_are_needed(tmp_path):
+    w = S.RolloutWriter(tmp_path)
+    for ep in range(3):
+        w.write_episode(*_episode(0, ep, success=True))
+    b = S.load_rollouts(tmp_path)
+    with pytest.raises(S.StoreError, match="no failures"):
+        b.require_both_classes("training")
+
+
+def test_schema_version_mismatch_is_refused(tmp_path):
+    w = S.RolloutWriter(tmp_path)
+    w.write_episode(*_episode(0, 0))
+    m = tmp_path / S.MANIFEST
+    rec = json.loads(m.read_text())
+    rec["schema_version"] = 99
+    m.write_text(json.dumps(rec) + "\n")
+    with pytest.raises(S.StoreError, match="schema_version 99"):
+        S.read_manifest(tmp_path)
+
+
+def test_damaged_episode_file_names_the_file(tmp_path):
+    w = S.RolloutWriter(tmp_path)
+    w.write_episode(*_episode(0, 0))
+    p = tmp_path / "episodes" / "task000_ep0000.npz"
+    p.write_bytes(p.read_bytes()[:40])
+    with pytest.raises(S.StoreError, match="task000_ep0000.npz is unreadable"):
+        S.load_rollouts(tmp_path)
+
+
+def test_env_error_episodes_are_not_outcomes(tmp_path):
+    w = S.RolloutWriter(tmp_path)
+    w.write_episode(*_episode(0, 0, success=True))
+    meta, arrays = _episode(0, 1, success=False)
+    meta["error"] = "MujocoException: unstable"
+    w.write_episode(meta, arrays)
+    assert S.load_rollouts(tmp_path).num == 1
+    assert S.load_rollouts(tmp_path, include_errors=True).num == 2
+
+
+def test_merge_joins_disjoint_shards_and_refuses_duplicates(tmp_path):
+    a, b = S.RolloutWriter(tmp_path / "a"), S.RolloutWriter(tmp_path / "b")
+    a.write_episode(*_episode(0, 0))
+    b.write_episode(*_episode(1, 0))
+    assert S.merge_stores([tmp_path / "a", tmp_path / "b"], tmp_path / "m") == 2
+    assert S.load_rollouts(tmp_path / "m").num == 2
+    b.write_episode(*_episode(0, 0))
+    with pytest.raises(S.StoreError, match="duplicate episode task000_ep0000"):
+        S.merge_stores([tmp_path / "a", tmp_path / "b"], tmp_path / "m2")
+
+
+def test_store_is_readable_with_numpy_alone(tmp_path):
+    """The documented format: a foreign writer (plain numpy + json) produces a valid store."""
+    (tmp_path / "episodes").mkdir()
+    meta = dict(task_id=2, task_name="x", instruction="y", episode_index=0, init_state_index=0,
+                success=False, seed=0, schema_version=1, key="robotlog_0001")
+    np.savez_compressed(tmp_path / "episodes" / "robotlog_0001.npz", env_step=np.arange(3),
+                        actions=np.zeros((3, 1, 7)), **{"feature/openvla:token=last": np.ones((3, 5))},
+                        __meta__=np.array(json.dumps(meta)))
+    b = S.load_rollouts(tmp_path)
+    assert b.labels.tolist() == [1] and b.dim == 5 and b.feature_name == "openvla:token=last"
