@@ -89,6 +89,15 @@ def test_plan_rejects_unknown_suite_and_too_many_episodes(tmp_path):
         plan_work(fake_args(tmp_path, episodes="3-5"))
 
 
+def test_policy_spec_errors_are_clear():
+    from libero_runner.policies import make_policy
+
+    with pytest.raises(ValueError, match="needs both --policy.config and --policy.dir"):
+        make_policy(PolicySpec(config="pi0_libero"))
+    with pytest.raises(ValueError, match="unknown policy 'http://x'"):
+        make_policy(PolicySpec(url="http://x"))
+
+
 def test_split_work_is_contiguous_balanced_and_complete(tmp_path):
     items = plan_work(fake_args(tmp_path, episodes_per_task=5))
     shards = split_work(items, 4)

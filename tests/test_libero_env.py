@@ -34,6 +34,31 @@ def env10():
     env.close()
 
 
+def test_offscreen_rendering_works_on_this_machine():
+    """MuJoCo's headless GL (Mesa EGL on a CPU machine) renders a lit box: not black, not garbage.
+    If this fails, nothing else here can: install libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1."""
+    import os
+
+    import mujoco
+
+    xml = """<mujoco><worldbody><light pos="0 0 3"/><camera name="c" pos="0 0 2"/>
+             <geom type="box" size=".3 .3 .3" rgba="1 0 0 1"/></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    try:
+        renderer = mujoco.Renderer(model, 64, 64)
+    except Exception as e:
+        pytest.fail(f"offscreen GL (MUJOCO_GL={os.environ.get('MUJOCO_GL')}) unavailable: {e}; "
+                    "install libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 (see `make sysdeps`)")
+    renderer.update_scene(data, camera="c")
+    img = renderer.render()
+    renderer.close()
+    assert img.shape == (64, 64, 3)
+    centre = img[24:40, 24:40].reshape(-1, 3).mean(0)
+    assert centre[0] > 100 and centre[0] > 2 * centre[1], f"the red box is not red: {centre}"
+
+
 def test_libero_10_tasks_come_from_the_package():
     import libero.libero.envs.bddl_utils as bddl_utils
 
