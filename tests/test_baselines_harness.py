@@ -126,3 +126,33 @@ def test_add_rows_puts_another_detector_in_the_table(full_run):
                      [{"seen_auc": 0.9, "unseen_auc": 0.8}, {"seen_auc": 0.7, "unseen_auc": 0.6}])
     table = harness.format_table(res)
     assert "| SAFE (Ours) | SAFE-MLP | 80.00 ± 10.00 | 70.00 ± 10.00 |" in table
+
+
+def test_cli_on_a_store(tmp_path):
+    """Store round trip: two features, token stats but no samples -> sample rows are '–'."""
+    from safe_jax.baselines import cli
+    from safe_jax.store import RolloutWriter
+
+    b = planted.planted_batch(n_tasks=5, per_task=8, t_min=6, t_max=9, dim=4)
+    w = RolloutWriter(tmp_path / "store")
+    for i in range(b.num):
+        n = int(b.lengths[i])
+        arrays = {
+            "env_step": b.env_steps[i, :n],
+            "actions": b.extras["actions"][i, :n],
+            "feature/a:token=mean": b.features[i, :n],
+            "feature/a:token=last": b.features[i, :n, ::-1],
+            "token/logprob": b.extras["token/logprob"][i, :n],
+            "token/entropy": b.extras["token/entropy"][i, :n],
+        }
+        meta = {"task_id": int(b.task_ids[i]), "task_name": "t", "instruction": "i", "episode_index": i,
+                "init_state_index": 0, "success": bool(b.labels[i] == 0), "seed": 0}
+        w.write_episode(meta, arrays)
+    assert cli.extras_in_every_episode(tmp_path / "store") == ["token/logprob", "token/entropy", "actions"]
+    res = cli.main(["--store", str(tmp_path / "store"), "--out", str(tmp_path / "out"), "--seeds", "0",
+                    "--methods", "mahalanobis,max_prob,action_var,stac_single"])
+    assert res["features"] == ["a:token=last", "a:token=mean"]
+    assert res["methods"]["max_prob"]["applies"] and res["methods"]["stac_single"]["applies"]
+    assert not res["methods"]["action_var"]["applies"]
+    assert res["methods"]["mahalanobis"]["per_seed"][0]["n_configs"] == 4
+    assert (tmp_path / "out" / "table.md").read_text().count("| – | – |") == 1

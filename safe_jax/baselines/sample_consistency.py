@@ -67,7 +67,11 @@ def _ward_heights_and_labels(x: jnp.ndarray):
     on squared Euclidean distances) and ``labels [K, K]``: row j = cluster id of every point
     after the first j merges."""
     k = x.shape[0]
-    d2 = jnp.maximum(((x[:, None, :] - x[None, :, :]) ** 2).sum(-1), 0.0)
+    # Gram-matrix distances avoid a [K, K, F] temporary per step; centring first keeps them
+    # accurate in float32 (the points are close together relative to their norm)
+    x = x - x.mean(0)
+    sq = (x * x).sum(-1)
+    d2 = jnp.maximum(sq[:, None] + sq[None, :] - 2.0 * x @ x.T, 0.0)
     big = jnp.inf
     eye = jnp.eye(k, dtype=bool)
     d2 = jnp.where(eye, big, d2)
