@@ -212,6 +212,7 @@ def _write_video(root: Path, key: str, frames: list[np.ndarray], fps: float) -> 
     os.close(fd)
     try:
         imageio.mimwrite(tmp, frames, fps=fps, macro_block_size=1)
+        os.chmod(tmp, 0o644)  # mkstemp makes it owner-only
         os.replace(tmp, videos / f"{key}.mp4")
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
