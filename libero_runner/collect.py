@@ -233,12 +233,14 @@ def run_items(
     Raises :class:`PolicyUnreachable` or :class:`CollectError` when going on makes no sense."""
     env_factory = env_factory or (lambda task: make_env(args, task))
     policy = policy if policy is not None else make_policy(args.policy)
+    announced = (getattr(policy, "metadata", None) or {}).get("safe/features") or ()
     protocol = Protocol(
         max_steps=max_steps_for(args),
         num_steps_wait=args.num_steps_wait,
         replan_steps=args.replan_steps,
         resize=args.resize,
         return_features=args.return_features,
+        expected_features=tuple(str(f) for f in announced),
     )
     env, env_task, consecutive_errors = None, None, 0
     try:

@@ -40,6 +40,8 @@ class Protocol:
     replan_steps: int = 5
     resize: int = 224
     return_features: bool = True
+    # features the server announced (metadata ``safe/features``): a reply without one is incomplete
+    expected_features: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass
@@ -120,13 +122,14 @@ def run_episode(
                 t += 1
                 continue
             if not plan:
-                stage = "policy"
+                stage = "observation"
                 request = policy_request(obs, prompt, p.resize)
                 request["safe/episode_id"] = episode_id
                 request["safe/reset"] = not calls
                 request["safe/return_features"] = p.return_features
                 if video:
                     frames.append(frame(obs))
+                stage = "policy"
                 ts = time.perf_counter()
                 reply = policy.infer(request)
                 infer_s += time.perf_counter() - ts
@@ -162,13 +165,16 @@ def run_episode(
         meta["error_source"] = "policy"
     except Exception as e:  # anything the simulator (or our observation code) raised
         meta["error"] = f"{stage}: {type(e).__name__}: {e}"
-        meta["error_source"] = "env" if stage in ("reset", "step", "render") else "policy"
+        meta["error_source"] = "policy" if stage == "policy" else "env"
         meta["traceback"] = traceback.format_exc(limit=8)
     n = len(calls)
     arrays, problems = _stack_steps(calls, n)
     if n == 0:
         arrays["actions"] = np.zeros((0, 0, 0), np.float32)
     arrays["env_step"] = np.asarray(env_steps, np.int32)
+    if p.return_features and n:  # (absent from only some replies is caught by _stack_steps)
+        problems += [f"feature/{f} announced by the server but absent from every reply"
+                     for f in p.expected_features if f"feature/{f}" not in arrays]
     if problems and meta["error"] is None:
         # e.g. the server dropped the features on an error reply: not a clean labelled rollout
         meta["error"] = "incomplete reply arrays: " + "; ".join(problems)

@@ -237,6 +237,16 @@ def test_missing_feature_in_a_reply_marks_the_episode_not_silently_shorter(tmp_p
     assert np.isnan(arrays[FEATURE][1]).all() and np.isfinite(arrays[FEATURE][0]).all()
 
 
+def test_a_feature_the_server_announced_but_never_sent_marks_the_episode(tmp_path):
+    class Announces(RandomPolicy):
+        metadata = {"safe/features": ["pi0/pre_velocity:hori=mean,diff=last"]}
+
+    collect(fake_args(tmp_path, tasks="0", episodes="0", max_steps=10), policy=Announces())
+    (rec,) = store.read_manifest(tmp_path)
+    assert "feature/pi0/pre_velocity:hori=mean,diff=last announced by the server but absent" in rec["error"]
+    assert rec["server_features"] == ["pi0/pre_velocity:hori=mean,diff=last"]
+
+
 def test_full_disk_gives_a_clear_error_and_leaves_nothing_corrupt(tmp_path, monkeypatch):
     real = np.savez_compressed
     calls = {"n": 0}
