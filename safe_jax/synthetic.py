@@ -35,7 +35,8 @@ class SyntheticConfig:
     action_dim: int = 7
     samples: int = 5
     tokens: int = 12
-    signal: float = 0.6  # strength of the planted failure drift, in noise std units
+    signal: float = 1.0  # strength of the planted failure drift (×3 noise std at full ramp)
+    task_scale: float = 1.5  # spread of the task-specific offsets (per dim, noise std units)
     seed: int = 0
 
 
@@ -47,8 +48,10 @@ def generate(cfg: SyntheticConfig = SyntheticConfig()):
     limits = np.linspace(cfg.min_task_len, cfg.max_task_len, cfg.n_tasks).round().astype(int)
     rng.shuffle(limits)
     for task in range(cfg.n_tasks):
-        offset = rng.normal(scale=3.0, size=cfg.dim)
-        progress = rng.normal(size=cfg.dim)
+        # Task structure lives orthogonal to the failure direction: tasks differ a lot, but
+        # not in the way failures do (else no detector could transfer to unseen tasks).
+        offset = _orthogonal(rng.normal(scale=cfg.task_scale, size=cfg.dim), fail_dir)
+        progress = _orthogonal(rng.normal(size=cfg.dim), fail_dir)
         progress *= 2.0 / np.linalg.norm(progress)
         p_success = rng.uniform(0.35, 0.75)
         base_action = rng.normal(scale=0.3, size=(cfg.action_horizon, cfg.action_dim))
@@ -101,6 +104,10 @@ def generate(cfg: SyntheticConfig = SyntheticConfig()):
                 "token/mask": tok_mask,
             }
             yield meta, arrays
+
+
+def _orthogonal(v: np.ndarray, u: np.ndarray) -> np.ndarray:
+    return v - (v @ u) * u
 
 
 def write_store(root: str | Path, cfg: SyntheticConfig = SyntheticConfig()) -> Path:
