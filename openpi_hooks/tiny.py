@@ -329,14 +329,16 @@ def make_tiny_libero_policy(
         sample_kwargs = {"max_decoding_steps": 16, **(sample_kwargs or {})}
     else:
         raise ValueError(f"unknown tiny model kind {kind!r}; expected 'pi0' or 'pi0_fast'")
-    return _policy.Policy(
+    policy = _policy.Policy(
         model,
-        rng=jax.random.key(seed),
         transforms=[_libero_policy.LiberoInputs(model_type=model_type), *model_inputs],
         output_transforms=[*model_outputs, _libero_policy.LiberoOutputs()],
         sample_kwargs=sample_kwargs,
         metadata={"tiny": kind},
     )
+    # openpi's Policy evaluates `rng or key(0)`, which a key array cannot answer: set it afterwards
+    policy._rng = jax.random.key(seed)
+    return policy
 
 
 # ----------------------------------------------------------------------------- helpers

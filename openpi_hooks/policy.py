@@ -1,0 +1,292 @@
+"""A monitored openpi policy: one jitted call per inference does sampling with features, on-device
+aggregation, the detector's streaming step and the comparison with the CP band.
+
+    policy = MonitoredPolicy(openpi_policy, monitor=load_monitor(DETECTOR))   # or monitor=None: collection
+    out = policy.infer(obs)                      # openpi's outputs + safe/* keys (numpy float32 / bool / int32 / str)
+
+openpi's input and output transforms are kept (``LiberoOutputs`` keeps only ``actions``, so the
+``safe/*`` keys are added after them). Monitor state lives in a :class:`Session` — one per client
+connection (the server makes them), keyed inside it by ``safe/episode_id``: a new id, or
+``safe/reset``, starts a fresh detector carry. See the wire contract in the README for the keys.
+
+Fail-safe: if the detector cannot run — a non-finite feature at this call, or a detector whose
+feature / dimension this model cannot produce — the reply still has the actions, ``safe/error``
+says why and ``safe/flag`` is ``on_monitor_error == "flag"``; a non-finite call does not advance
+the detector's carry.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any, Literal
+
+import flax.nnx as nnx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from openpi.models import model as _model
+from openpi.policies import policy as _policy
+from openpi_hooks import features as hook_features
+from openpi_hooks import guards
+from openpi_hooks import pi0_fast_features
+
+logger = logging.getLogger(__name__)
+
+OnError = Literal["flag", "ignore"]
+SAFE_PREFIX = "safe/"
+REQUEST_KEYS = ("safe/episode_id", "safe/reset", "safe/return_features")
+
+
+class ObservationError(ValueError):
+    """The client's observation is malformed (missing key, wrong shape / dtype); the message says which."""
+
+
+@dataclasses.dataclass
+class Session:
+    """Monitor state of one client: the current episode id and the detector carry."""
+
+    episode_id: str | None = None
+    state: Any = None
+    calls: int = 0
+
+
+class MonitoredPolicy(_policy.BasePolicy):
+    def __init__(
+        self,
+        policy: _policy.Policy,
+        *,
+        monitor=None,
+        features: tuple[str, ...] | None = None,
+        on_monitor_error: OnError = "flag",
+        num_samples: int = 0,
+        sample_temperature: float = 1.0,
+        entropy_vocab: Literal["full", "action"] | tuple[int, int] = "full",
+    ):
+        guards.require_attrs(
+            policy, ["_model", "_input_transform", "_output_transform", "_sample_kwargs", "_rng", "metadata"],
+            "openpi Policy",
+        )
+        if getattr(policy, "_is_pytorch_model", False):
+            raise TypeError("MonitoredPolicy needs an openpi JAX model; this Policy wraps a PyTorch model")
+        if on_monitor_error not in ("flag", "ignore"):
+            raise ValueError(f"on_monitor_error must be 'flag' or 'ignore', got {on_monitor_error!r}")
+        if num_samples < 0:
+            raise ValueError(f"num_samples must be >= 0, got {num_samples}")
+        self._policy = policy
+        model = policy._model
+        self.kind = hook_features.model_kind(model)
+        self._sample_kwargs = dict(policy._sample_kwargs)
+        self._rng = policy._rng
+        self._on_error_flag = on_monitor_error == "flag"
+        self.on_monitor_error = on_monitor_error
+        self.num_samples = int(num_samples)
+        self._fast_kwargs = {}
+        if self.kind == "pi0_fast":
+            self._fast_kwargs["entropy_vocab"] = _resolve_vocab(entropy_vocab, model)
+        self.feature_set = hook_features.FeatureSet.create(self.kind, features, hook_features.feature_width(model))
+        self.monitor = monitor
+        self.monitor_error = ""  # a static reason the detector cannot run on this model ("" when it can)
+        if monitor is not None:
+            self.monitor_error = self._check_monitor(monitor)
+            if self.monitor_error:
+                logger.error("detector disabled: %s (replies carry safe/error)", self.monitor_error)
+        self._monitor_active = monitor is not None and not self.monitor_error
+        self._graphdef, self._model_state = nnx.split(model)
+        self._signature = None
+        self._default_session = Session()
+        self._step = jax.jit(self._fused_step)
+        self._temperature = float(sample_temperature)
+
+    # ------------------------------------------------------------------ setup
+
+    def _check_monitor(self, monitor) -> str:
+        try:
+            self.feature_set = self.feature_set.with_name(monitor.feature_name)
+        except ValueError as e:
+            return f"detector reads {monitor.feature_name!r}, which this {self.kind} model cannot produce: {e}"
+        dim = self.feature_set.dims()[hook_features.FeatureSpec.parse(monitor.feature_name).name]
+        if dim != monitor.feature_dim:
+            return f"detector expects {monitor.feature_name!r} of dim {monitor.feature_dim}, this model's is {dim}"
+        try:
+            jax.eval_shape(monitor.step, monitor.params, monitor.init_state(), jax.ShapeDtypeStruct((dim,), jnp.float32))
+        except Exception as e:  # noqa: BLE001 - any failure means the detector cannot run; say why
+            return f"detector step fails on a [{dim}] feature: {type(e).__name__}: {e}"
+        return ""
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        return {
+            **self._policy.metadata,
+            "safe/detector": self.monitor.metadata() if self.monitor is not None else None,
+            "safe/detector_error": self.monitor_error,
+            "safe/features": list(self.feature_set.names),
+            "safe/feature_dims": self.feature_set.dims(),
+            "safe/on_monitor_error": self.on_monitor_error,
+            "safe/num_samples": self.num_samples,
+            "safe/model": self.kind,
+        }
+
+    def new_session(self) -> Session:
+        return Session()
+
+    # ------------------------------------------------------------------ the fused, jitted step
+
+    def _fused_step(self, model_state, rng, observation, mon_params, mon_state, noise=None):
+        model = nnx.merge(self._graphdef, model_state)
+        sample_kwargs = self._sample_kwargs if noise is None else {**self._sample_kwargs, "noise": noise}
+        actions, raw = hook_features.sample_with_features(self.kind, model, rng, observation, sample_kwargs, **self._fast_kwargs)
+        feats = hook_features.aggregate(self.feature_set, raw)
+        out = {"actions": actions, "features": {k: v[0] for k, v in feats.items()}}
+        if self.kind == "pi0_fast":
+            out["token"] = {k: raw[k][0] for k in ("logprob", "entropy", "mask")}
+        if self.num_samples:
+            sample_rng = jax.random.fold_in(rng, 1)
+            out["samples"] = hook_features.sample_k(
+                self.kind, model, sample_rng, observation, self.num_samples, self._sample_kwargs, self._temperature
+            )[:, 0]
+        if self._monitor_active:
+            x = out["features"][self.monitor.feature_name]
+            finite = jnp.all(jnp.isfinite(x))
+            new_state, m = self.monitor.step(mon_params, mon_state, jnp.where(finite, x, 0.0))
+            new_state = jax.tree.map(lambda n, o: jnp.where(finite, n, o), new_state, mon_state)
+            m = dict(m)
+            m["score"] = jnp.where(finite, m["score"], jnp.nan)
+            m["flag"] = jnp.where(finite, m["flag"], self._on_error_flag)
+            m["finite"] = finite
+            out["monitor"] = m
+            return out, new_state
+        return out, mon_state
+
+    # ------------------------------------------------------------------ inference
+
+    def infer(self, obs: dict, *, session: Session | None = None, noise: np.ndarray | None = None) -> dict:  # type: ignore[override]
+        session = self._default_session if session is None else session
+        if not isinstance(obs, dict):
+            raise ObservationError(f"observation must be a dict, got {type(obs).__name__}")
+        request = {k: obs[k] for k in REQUEST_KEYS if k in obs}
+        obs = {k: v for k, v in obs.items() if not k.startswith(SAFE_PREFIX)}
+        inputs = self._transform_inputs(obs)
+        self._check_signature(inputs)
+        self._rng, sample_rng = jax.random.split(self._rng)
+        if noise is not None:
+            if self.kind != "pi0":
+                raise ObservationError("noise= is only understood by π0 models")
+            noise = jnp.asarray(noise)
+            noise = noise[None] if noise.ndim == 2 else noise
+        observation = _model.Observation.from_dict(inputs)
+
+        mon_params = self.monitor.params if self._monitor_active else None
+        if self._monitor_active:
+            self._maybe_reset(session, request)
+        mon_state = session.state if self._monitor_active else None
+
+        start = time.monotonic()
+        out, new_state = self._step(self._model_state, sample_rng, observation, mon_params, mon_state, noise)
+        out = jax.device_get(out)
+        model_ms = (time.monotonic() - start) * 1000
+        if self._monitor_active:
+            session.state = new_state
+        session.calls += 1
+
+        outputs = {"state": np.asarray(inputs["state"][0]), "actions": np.asarray(out["actions"][0])}
+        outputs = self._policy._output_transform(outputs)
+        outputs["policy_timing"] = {"infer_ms": model_ms}
+        outputs.update(self._safe_keys(out, inputs, request))
+        return outputs
+
+    def reset(self) -> None:
+        self._default_session = Session()
+
+    # ------------------------------------------------------------------ helpers
+
+    def _transform_inputs(self, obs: dict) -> dict:
+        inputs = jax.tree.map(lambda x: x, obs)
+        try:
+            inputs = self._policy._input_transform(inputs)
+        except KeyError as e:
+            raise ObservationError(f"malformed observation: missing key {e} (got keys {sorted(obs)})") from None
+        except (ValueError, TypeError, IndexError, AttributeError) as e:
+            raise ObservationError(f"malformed observation: the input transforms failed: {type(e).__name__}: {e}") from None
+        try:
+            return jax.tree.map(lambda x: jnp.asarray(x)[np.newaxis, ...], inputs)
+        except (TypeError, ValueError) as e:
+            raise ObservationError(f"malformed observation: a value is not an array: {e}") from None
+
+    def _check_signature(self, inputs: dict) -> None:
+        """The first observation fixes the shapes the step is compiled for; a later one that differs
+        is refused (naming the key) instead of silently recompiling or failing deep inside the model."""
+        flat = {"/".join(str(getattr(k, "key", k)) for k in path): (tuple(x.shape), str(x.dtype))
+                for path, x in jax.tree_util.tree_flatten_with_path(inputs)[0]}
+        if self._signature is None:
+            state = flat.get("state")
+            if state is not None and not np.issubdtype(np.dtype(state[1]), np.floating):
+                raise ObservationError(f"malformed observation: state must be a float array, got dtype {state[1]}")
+            self._signature = flat
+            return
+        if flat.keys() != self._signature.keys():
+            raise ObservationError(
+                f"malformed observation: after the input transforms it has keys {sorted(flat)}, expected {sorted(self._signature)}"
+            )
+        for k, (shape, dtype) in flat.items():
+            want = self._signature[k]
+            if (shape, dtype) != want:
+                raise ObservationError(f"malformed observation: {k!r} has shape {shape} dtype {dtype}, expected shape {want[0]} dtype {want[1]}")
+
+    def _maybe_reset(self, session: Session, request: dict) -> None:
+        episode_id = request.get("safe/episode_id")
+        episode_id = None if episode_id is None else str(episode_id)
+        reset = bool(np.asarray(request.get("safe/reset", False)))
+        if session.state is None or reset or (episode_id is not None and episode_id != session.episode_id):
+            session.state = self.monitor.init_state()
+            session.calls = 0
+        if episode_id is not None:
+            session.episode_id = episode_id
+
+    def _safe_keys(self, out: dict, inputs: dict, request: dict) -> dict:
+        keys: dict[str, Any] = {}
+        if self.monitor is not None:
+            if self._monitor_active:
+                m = out["monitor"]
+                error = "" if bool(m["finite"]) else (
+                    f"feature {self.monitor.feature_name!r} is not finite at this call; detector step skipped"
+                )
+                keys.update({
+                    "safe/score": np.float32(m["score"]),
+                    "safe/threshold": np.float32(m["threshold"]),
+                    "safe/flag": np.bool_(m["flag"]),
+                    "safe/step": np.int32(m["step"]),
+                    "safe/error": error,
+                })
+            else:
+                keys.update({
+                    "safe/score": np.float32(np.nan),
+                    "safe/threshold": np.float32(np.nan),
+                    "safe/flag": np.bool_(self._on_error_flag),
+                    "safe/step": np.int32(-1),
+                    "safe/error": self.monitor_error,
+                })
+        if bool(np.asarray(request.get("safe/return_features", False))):
+            for name, v in out["features"].items():
+                keys[f"safe/feature/{name}"] = np.asarray(v, np.float32)
+            if "token" in out:
+                keys["safe/token/logprob"] = np.asarray(out["token"]["logprob"], np.float32)
+                keys["safe/token/entropy"] = np.asarray(out["token"]["entropy"], np.float32)
+                keys["safe/token/mask"] = np.asarray(out["token"]["mask"], bool)
+            if "samples" in out:
+                state = np.asarray(inputs["state"][0])
+                samples = [self._policy._output_transform({"state": state, "actions": np.asarray(a)})["actions"]
+                           for a in out["samples"]]
+                keys["safe/samples/actions"] = np.stack(samples).astype(np.float32)
+        return keys
+
+
+def _resolve_vocab(entropy_vocab, model):
+    if entropy_vocab == "full":
+        return None
+    if entropy_vocab == "action":
+        return pi0_fast_features.fast_action_vocab(pi0_fast_features.vocab_size(model))
+    lo, hi = entropy_vocab
+    return int(lo), int(hi)
