@@ -88,6 +88,8 @@ class Demo:
     models: tuple[Literal["mlp", "lstm"], ...] = ("mlp", "lstm")
     epochs: int = 300
     """fewer than the paper's 1000 so the demo fits minutes on 2 CPU cores"""
+    lstm_epochs: int = 100
+    """SAFE-LSTM's recurrence dominates CPU time; it converges in far fewer epochs here"""
     lrs: tuple[float, ...] = (1e-3, 3e-3)
     l2s: tuple[float, ...] = (1e-2,)
     baselines: bool = True
@@ -101,12 +103,12 @@ def _load(store: Path, feature: str | None, extras=()):
     return load_rollouts(store, feature, extras=extras)
 
 
-def _protocol(models, seeds, lrs, l2s, epochs, alpha):
+def _protocol(models, seeds, lrs, l2s, epochs, alpha, lstm_epochs=None):
     from safe_jax import evaluate, training
 
     return evaluate.ProtocolConfig(
         models=tuple(models), seeds=tuple(seeds), grid=evaluate.SafeGrid(lrs=tuple(lrs), l2s=tuple(l2s)),
-        train=training.TrainConfig(epochs=epochs), alpha=alpha,
+        train=training.TrainConfig(epochs=epochs), alpha=alpha, lstm_epochs=lstm_epochs,
     )
 
 
@@ -169,10 +171,11 @@ def _baseline_rows(batch, seeds, alpha):
     return harness.run_baselines(batch, seeds=tuple(seeds), alpha=alpha)
 
 
-def run_evaluation(batch, out: Path, *, models, seeds, lrs, l2s, epochs, alpha, baselines: bool, store_name: str) -> dict:
+def run_evaluation(batch, out: Path, *, models, seeds, lrs, l2s, epochs, alpha, baselines: bool, store_name: str,
+                   lstm_epochs: int | None = None) -> dict:
     from safe_jax import evaluate, report
 
-    pcfg = _protocol(models, seeds, lrs, l2s, epochs, alpha)
+    pcfg = _protocol(models, seeds, lrs, l2s, epochs, alpha, lstm_epochs)
     results = evaluate.run_protocol(batch, pcfg)
     extra = _baseline_rows(batch, seeds, alpha) if baselines else None
     payload = report.write_report(out, results, batch, alpha=alpha, store=store_name, extra_rows=extra)
@@ -249,7 +252,7 @@ def cmd_demo(a: Demo) -> dict:
     extras = _baseline_extras(store) if a.baselines else ()
     batch = _load(store, None, extras)
     return run_evaluation(batch, a.out, models=a.models, seeds=a.seeds, lrs=a.lrs, l2s=a.l2s, epochs=a.epochs,
-                          alpha=0.15, baselines=a.baselines, store_name=name)
+                          alpha=0.15, baselines=a.baselines, store_name=name, lstm_epochs=a.lstm_epochs)
 
 
 def embedded_default() -> Path | None:

@@ -10,6 +10,7 @@ Across seeds: mean ± std.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 
 import jax
@@ -40,10 +41,17 @@ class ProtocolConfig:
     seeds: tuple[int, ...] = (0, 1, 2)
     grid: SafeGrid = SafeGrid()
     train: training.TrainConfig = training.TrainConfig()
+    lstm_epochs: int | None = None  # override for SAFE-LSTM (its recurrence is the slow part on CPU)
     hidden: int = 256
     alphas: tuple[float, ...] = DEFAULT_ALPHAS
     alpha: float = 0.15  # the operating point reported in tables (paper App. C)
     cp_seed: int = 0
+
+
+def train_config_for(pcfg: ProtocolConfig, kind: str) -> training.TrainConfig:
+    if kind == "lstm" and pcfg.lstm_epochs is not None:
+        return dataclasses.replace(pcfg.train, epochs=pcfg.lstm_epochs)
+    return pcfg.train
 
 
 @dataclasses.dataclass
@@ -60,11 +68,15 @@ def _horizon(batch: RolloutBatch) -> np.ndarray:
     return metrics.task_min_lengths(batch.lengths, batch.task_ids)
 
 
+@functools.lru_cache(maxsize=32)
+def _scorer(config: det_lib.DetectorConfig):
+    graphdef = det_lib.abstract_graphdef(config)
+    return jax.jit(lambda p, x, m: det_lib.offline_scores(graphdef, p, x, m))
+
+
 def detector_scores(config: det_lib.DetectorConfig, params, batch: RolloutBatch, rows) -> np.ndarray:
     rows = np.asarray(rows)
-    graphdef = det_lib.abstract_graphdef(config)
-    fn = jax.jit(lambda p, x, m: det_lib.offline_scores(graphdef, p, x, m))
-    return np.asarray(fn(params, jnp.asarray(batch.features[rows]), jnp.asarray(batch.mask[rows])))
+    return np.asarray(_scorer(config)(params, jnp.asarray(batch.features[rows]), jnp.asarray(batch.mask[rows])))
 
 
 def fit_and_select(
@@ -84,7 +96,7 @@ def fit_and_select(
         raise ValueError(f"split seed {split.seed}: the train set has no {kind_missing}; SAFE needs both")
     cfg = det_lib.DetectorConfig(kind=kind, input_dim=batch.dim, hidden=pcfg.hidden)
     grid = pcfg.grid.grid(seed_offset=split.seed * 1000)
-    res = training.train_grid(cfg, grid, tr.features, tr.mask, labels, pcfg.train, progress=progress,
+    res = training.train_grid(cfg, grid, tr.features, tr.mask, labels, train_config_for(pcfg, kind), progress=progress,
                               desc=f"{MODEL_NAMES[kind]} seed {split.seed} ({len(grid)} configs)")
     ev = batch.subset(split.eval_seen)
     horizon = _horizon(batch)[split.eval_seen]
@@ -148,7 +160,7 @@ def summarize(per_seed: Sequence[dict], alphas: Sequence[float], alpha: float) -
 def run_protocol(batch: RolloutBatch, pcfg: ProtocolConfig = ProtocolConfig(), *, progress: bool = True) -> dict:
     """SAFE-MLP / SAFE-LSTM under the paper's protocol; returns JSON-able results plus the raw
     per-seed objects (under ``"_raw"``) for plotting."""
-    results = {"models": {}, "_raw": {}}
+    results = {"models": {}, "_raw": {}, "protocol": dataclasses.asdict(pcfg)}
     for kind in pcfg.models:
         raws = [run_seed(batch, seed, kind, pcfg, progress=progress) for seed in pcfg.seeds]
         per_seed = [r["summary"] for r in raws]

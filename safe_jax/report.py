@@ -74,6 +74,12 @@ def write_report(out_dir, results: dict, batch: RolloutBatch, *, alpha: float, s
     if extra_rows:
         rows.update(extra_rows)
     table = markdown_table(rows, alpha=alpha, data_note=note)
+    proto = results.get("protocol")
+    if proto:
+        ep = proto["train"]["epochs"]
+        lstm_ep = proto.get("lstm_epochs") or ep
+        table += (f"\nSAFE training: {ep} epochs (LSTM {lstm_ep}; the paper uses 1000), grid lr {list(proto['grid']['lrs'])} "
+                  f"× λ {list(proto['grid']['l2s'])}, selected on eval-seen ROC-AUC.\n")
     (out / "table.md").write_text(table)
     payload = {
         "synthetic": synthetic,
@@ -82,6 +88,7 @@ def write_report(out_dir, results: dict, batch: RolloutBatch, *, alpha: float, s
         "n_rollouts": batch.num,
         "n_failures": int(batch.labels.sum()),
         "alpha": alpha,
+        "protocol": results.get("protocol"),
         "machine": machine(),
         "methods": rows,
     }

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 
@@ -149,6 +150,25 @@ def make_train_fn(det_cfg: det_lib.DetectorConfig, train_cfg: TrainConfig, n_rol
     return run, optimizer
 
 
+@functools.lru_cache(maxsize=32)
+def _compiled(det_cfg: det_lib.DetectorConfig, train_cfg: TrainConfig, n: int, per_chunk: int):
+    """(init, step) jitted programs for one problem shape, built once per process (repeated
+    runs, e.g. one per split seed or a sequential baseline, must not pay compilation again)."""
+    run, optimizer = make_train_fn(det_cfg, train_cfg, n, per_chunk)
+
+    @jax.jit
+    def init(seeds, lrs):
+        def one(seed, lr):
+            key = jax.random.key(seed)
+            _, params = nnx.split(det_lib.build(det_cfg, nnx.Rngs(jax.random.fold_in(key, 0))))
+            return params, optimizer(lr).init(params), jax.random.fold_in(key, 1)
+
+        return jax.vmap(one)(seeds, lrs)
+
+    step = jax.jit(jax.vmap(run, in_axes=(0, 0, 0, 0, 0, None, None, None)))
+    return init, step
+
+
 @dataclasses.dataclass
 class TrainResult:
     params: object  # nnx.State pytree with a leading [G] axis
@@ -185,22 +205,11 @@ def train_grid(
     while train_cfg.epochs % chunks:
         chunks -= 1
     per_chunk = train_cfg.epochs // chunks
-    run, optimizer = make_train_fn(det_cfg, train_cfg, n, per_chunk)
+    init, step = _compiled(det_cfg, train_cfg, n, per_chunk)
 
     seeds = jnp.asarray(grid.seed, jnp.uint32)
     lrs = jnp.asarray(grid.lr, jnp.float32)
     l2s = jnp.asarray(grid.l2, jnp.float32)
-
-    @jax.jit
-    def init(seeds, lrs):
-        def one(seed, lr):
-            key = jax.random.key(seed)
-            _, params = nnx.split(det_lib.build(det_cfg, nnx.Rngs(jax.random.fold_in(key, 0))))
-            return params, optimizer(lr).init(params), jax.random.fold_in(key, 1)
-
-        return jax.vmap(one)(seeds, lrs)
-
-    step = jax.jit(jax.vmap(run, in_axes=(0, 0, 0, 0, 0, None, None, None)))
     params, opt_state, keys = init(seeds, lrs)
     all_losses = []
     bar = tqdm(total=train_cfg.epochs, desc=desc or f"train {det_cfg.kind} x{len(grid)}", disable=not progress, leave=False)
@@ -217,11 +226,15 @@ def train_grid(
     return TrainResult(params=params, losses=losses, grid=grid, config=det_cfg)
 
 
+@functools.lru_cache(maxsize=32)
+def _grid_scorer(det_cfg: det_lib.DetectorConfig):
+    graphdef = det_lib.abstract_graphdef(det_cfg)
+    return jax.jit(jax.vmap(lambda p, x, m: det_lib.offline_scores(graphdef, p, x, m), in_axes=(0, None, None)))
+
+
 def scores_for_grid(det_cfg: det_lib.DetectorConfig, params, x, mask) -> jax.Array:
     """Offline scores of every grid member: [G, N, T]."""
-    graphdef = det_lib.abstract_graphdef(det_cfg)
-    fn = jax.jit(jax.vmap(lambda p, x, m: det_lib.offline_scores(graphdef, p, x, m), in_axes=(0, None, None)))
-    return fn(params, jnp.asarray(x, jnp.float32), jnp.asarray(mask, bool))
+    return _grid_scorer(det_cfg)(params, jnp.asarray(x, jnp.float32), jnp.asarray(mask, bool))
 
 
 def index_params(params, i: int):

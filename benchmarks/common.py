@@ -1,0 +1,67 @@
+"""Shared by the benchmark scripts: the machine description, A/B-interleaved timing, and
+writing a JSON of raw figures plus a markdown summary."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+
+def machine() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    info = {
+        "cpu_model": cpu,
+        "cores": os.cpu_count(),
+        "load_avg_1m_at_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
+    try:
+        import jax
+
+        info["jax"] = jax.__version__
+        info["jax_devices"] = [f"{d.platform}:{getattr(d, 'device_kind', '')}" for d in jax.devices()]
+    except Exception as e:  # pragma: no cover
+        info["jax_devices"] = f"unavailable: {e}"
+    return info
+
+
+def interleaved(fns: dict[str, Callable[[], object]], *, warmup: int = 2, reps: int = 7) -> dict[str, dict]:
+    """Time each callable ``reps`` times, round-robin (A, B, C, A, B, C, ...) after ``warmup``
+    rounds, so drift in machine load hits every variant alike. Each callable must block until
+    its result is ready. Returns per-variant median / min / all samples in milliseconds."""
+    for _ in range(warmup):
+        for f in fns.values():
+            f()
+    samples = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, f in fns.items():
+            t = time.perf_counter()
+            f()
+            samples[k].append((time.perf_counter() - t) * 1e3)
+    return {k: {"median_ms": statistics.median(v), "min_ms": min(v), "samples_ms": v} for k, v in samples.items()}
+
+
+def write(out_dir: str | os.PathLike, name: str, figures: dict, markdown: str) -> tuple[Path, Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    figures = {"benchmark": name, "machine": machine(), **figures}
+    j = out / f"{name}.json"
+    j.write_text(json.dumps(figures, indent=1))
+    m = out / f"{name}.md"
+    mach = figures["machine"]
+    m.write_text(f"# {name}\n\nMachine: {mach['cpu_model']}, {mach['cores']} cores, jax devices {mach.get('jax_devices')}"
+                 f" (load {mach.get('load_avg_1m_at_start')})\n\n{markdown}\n")
+    return j, m
