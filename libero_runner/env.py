@@ -78,6 +78,13 @@ class LiberoEnv:
         if self.cameras:
             self._install_render_gate()
         self._render = self.render_every_step
+        # The reset samples a random object placement (from the global numpy RNG, which every
+        # reset advances) and steps the sim once; the fixed init state then overwrites qpos/qvel
+        # but not the constraint solver's warm start, so an episode would depend (at ~1e-12,
+        # growing chaotically over 500 steps) on how many episodes this env ran before. Zeroing
+        # it makes an episode a function of its init state and actions only: a resumed or
+        # sharded collection reproduces an uninterrupted one bit for bit.
+        self._env.sim.data.qacc_warmstart[:] = 0.0
         obs = self._env.set_init_state(self._init_states[init_state_index])
         return self._strip_blank(obs)
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import time
+from pathlib import Path
 from typing import Annotated, Any, Protocol
 
 import numpy as np
@@ -42,6 +43,13 @@ class PolicySpec:
     # openpi training config name (e.g. pi0_libero) and checkpoint directory, for in-process use.
     config: str | None = None
     dir: str | None = None
+    # In-process only (a server has its own): openpi_hooks' feature / detector options.
+    features: tuple[str, ...] | None = None
+    """aggregated features to emit (default: the model's, e.g. pi0/pre_velocity:hori=mean,diff=last)"""
+    detector: str | None = None
+    """SAFE detector checkpoint to run online (its scores are recorded as monitor/*)"""
+    num_samples: int = 0
+    """extra action samples per call (recorded as samples/actions)"""
     # Connecting: attempts x (open timeout + backoff) bounds the wait for an absent server.
     connect_attempts: int = 5
     connect_timeout_s: float = 10.0
@@ -59,7 +67,7 @@ def make_policy(spec: PolicySpec) -> Policy:
     if spec.config or spec.dir:
         if not (spec.config and spec.dir):
             raise ValueError("an in-process policy needs both --policy.config and --policy.dir")
-        return _load_openpi_policy(spec.config, spec.dir)
+        return _in_process_policy(spec, checkpoint=(spec.config, spec.dir))
     url = spec.url
     if url.startswith(("ws://", "wss://")):
         return WebsocketPolicy(
@@ -72,24 +80,26 @@ def make_policy(spec: PolicySpec) -> Policy:
     if url in ("random", "zero"):
         return RandomPolicy(zero=url == "zero")
     if url.startswith("tiny:"):  # a random-weight openpi model of the real classes, in-process
-        from openpi_hooks import tiny
-
-        return tiny.make_tiny_libero_policy(url[len("tiny:"):])
+        return _in_process_policy(spec, tiny=url[len("tiny:"):])
     raise ValueError(
         f"unknown policy {url!r}: use ws://host:port, 'random', 'zero', 'tiny:pi0', 'tiny:pi0_fast', "
         "or --policy.config/--policy.dir"
     )
 
 
-def _load_openpi_policy(config_name: str, checkpoint_dir: str) -> Policy:
-    from openpi.policies import policy_config
-    from openpi.training import config as openpi_config
+def _in_process_policy(spec: PolicySpec, *, checkpoint: tuple[str, str] | None = None, tiny: str | None = None):
+    """The same feature-emitting (optionally monitored) policy the server wraps, in this process."""
+    from openpi_hooks import serve
 
-    try:
-        cfg = openpi_config.get_config(config_name)
-    except ValueError as e:
-        raise ValueError(f"unknown openpi config {config_name!r}: {e}") from None
-    return policy_config.create_trained_policy(cfg, checkpoint_dir)
+    if tiny is not None:
+        if tiny not in ("pi0", "pi0_fast"):
+            raise ValueError(f"unknown tiny model {tiny!r}; expected tiny:pi0 or tiny:pi0_fast")
+        which = serve.Tiny(model=tiny)
+    else:
+        which = serve.Checkpoint(config=checkpoint[0], dir=checkpoint[1])
+    args = serve.Args(policy=which, features=spec.features, num_samples=spec.num_samples,
+                      detector=None if spec.detector is None else Path(spec.detector))
+    return serve.create_policy(args)
 
 
 # ----------------------------------------------------------------------------- websocket
