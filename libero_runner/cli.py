@@ -38,6 +38,9 @@ def run_collect(args: CollectArgs) -> int:
     except (CollectError, SuiteError, StoreError, PolicyUnreachable, ValueError) as e:
         print(f"collect: error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # before any episode ran (e.g. while connecting)
+        print("collect: interrupted before collecting; nothing was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
     ok = s.written - s.errors
     print(
         f"collect: {s.written} episode(s) written to {args.out} ({s.successes}/{ok} successes, "

@@ -44,6 +44,7 @@ class CollectArgs:
     out: Path
     """Rollout store directory (created; an existing store is resumed)."""
     suite: str = "libero_10"
+    """libero_spatial | libero_object | libero_goal | libero_10 | libero_90."""
     policy: PolicySpec = PolicySpec()
     episodes_per_task: int = 50
     """Episodes per task, each from one of the task's fixed initial states (openpi: 50)."""
@@ -54,10 +55,15 @@ class CollectArgs:
     max_steps: int | None = None
     """Policy-controlled steps per episode; default the suite's (libero_10: 520)."""
     num_steps_wait: int = 10
+    """Dummy (open-gripper, no-motion) steps while objects settle, before the first query."""
     replan_steps: int = 5
+    """Actions executed from each chunk before the policy is queried again."""
     seed: int = 7
+    """Env seed (openpi's default; it still moves objects despite the fixed init states)."""
     resize: int = 224
+    """Side of the images sent to the policy (resize with zero padding)."""
     resolution: int = 256
+    """Camera resolution rendered by the simulator."""
     video: bool = False
     """Also write <out>/videos/<key>.mp4 (agentview | wrist, the frames the policy saw)."""
     workers: int = 1
@@ -75,6 +81,7 @@ class CollectArgs:
     sim_step_delay_s: float = 0.0
     """Fake sim only: seconds per step (makes interrupt tests deterministic)."""
     quiet: bool = False
+    """No progress bars."""
 
 
 @dataclasses.dataclass(frozen=True)

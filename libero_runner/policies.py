@@ -40,9 +40,10 @@ class PolicySpec:
     policy loaded in this process)."""
 
     url: Annotated[str, tyro.conf.arg(aliases=("--policy",))] = "ws://127.0.0.1:8000"
-    # openpi training config name (e.g. pi0_libero) and checkpoint directory, for in-process use.
     config: str | None = None
+    """openpi training config name (e.g. pi0_libero), to load the policy in this process"""
     dir: str | None = None
+    """its checkpoint directory"""
     # In-process only (a server has its own): openpi_hooks' feature / detector options.
     features: tuple[str, ...] | None = None
     """aggregated features to emit (default: the model's, e.g. pi0/pre_velocity:hori=mean,diff=last)"""
