@@ -288,5 +288,11 @@ def main(argv: list[str] | None = None):
     raise SystemExit(f"unknown command {argv[:1]}")
 
 
-if __name__ == "__main__":
+def entry() -> int:
+    """Console-script entry: run, and exit 0 (main's return value is for Python callers)."""
     main()
+    return 0
+
+
+if __name__ == "__main__":
+    entry()
