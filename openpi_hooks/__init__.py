@@ -1,0 +1,13 @@
+"""openpi integration of safe-jax: last-layer features from π0 / π0-FAST and a monitored policy server.
+
+Modules (import what you need; each pulls in openpi):
+
+- ``openpi_hooks.pi0_features.sample_actions_with_features(model, rng, obs, *, num_steps=10, noise=None)``
+- ``openpi_hooks.pi0_fast_features.sample_actions_with_features(model, rng, obs, *, max_decoding_steps=256,
+  temperature=0.0, entropy_vocab=None)``
+- ``openpi_hooks.features``: ``FeatureSet``, ``aggregate``, ``sample_k`` (on-device aggregation, K samples)
+- ``openpi_hooks.policy.MonitoredPolicy(policy, *, monitor=None, features=None, on_monitor_error="flag",
+  num_samples=0, ...)`` with ``.infer(obs, *, session=None)``
+- ``openpi_hooks.server.MonitoredPolicyServer`` / ``serve_in_thread``; ``openpi_hooks.serve.main(argv)`` (CLI)
+- ``openpi_hooks.tiny``: random-weight tiny models of the real classes, tokenizers, LIBERO policies
+"""

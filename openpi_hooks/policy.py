@@ -18,6 +18,7 @@ the detector's carry.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import logging
 import time
 from typing import Any, Literal
@@ -30,7 +31,7 @@ import numpy as np
 from openpi.models import model as _model
 from openpi.policies import policy as _policy
 from openpi_hooks import features as hook_features
-from openpi_hooks import guards
+from openpi_hooks import guards, jax_cache
 from openpi_hooks import pi0_fast_features
 
 logger = logging.getLogger(__name__)
@@ -78,7 +79,7 @@ class MonitoredPolicy(_policy.BasePolicy):
         self._policy = policy
         model = policy._model
         self.kind = hook_features.model_kind(model)
-        self._sample_kwargs = dict(policy._sample_kwargs)
+        self._sample_kwargs = _with_signature_defaults(model, self.kind, dict(policy._sample_kwargs))
         self._rng = policy._rng
         self._on_error_flag = on_monitor_error == "flag"
         self.on_monitor_error = on_monitor_error
@@ -98,6 +99,7 @@ class MonitoredPolicy(_policy.BasePolicy):
         self._signature = None
         self._default_session = Session()
         self._step = jax.jit(self._fused_step)
+        self._compiled: set[bool] = set()
         self._temperature = float(sample_temperature)
 
     # ------------------------------------------------------------------ setup
@@ -184,7 +186,13 @@ class MonitoredPolicy(_policy.BasePolicy):
         mon_state = session.state if self._monitor_active else None
 
         start = time.monotonic()
-        out, new_state = self._step(self._model_state, sample_rng, observation, mon_params, mon_state, noise)
+        compile_key = noise is None
+        if compile_key not in self._compiled and jax_cache.needs_fresh_compile(self.kind):
+            with jax_cache.persistent_cache_disabled():  # first call compiles; see jax_cache
+                out, new_state = self._step(self._model_state, sample_rng, observation, mon_params, mon_state, noise)
+        else:
+            out, new_state = self._step(self._model_state, sample_rng, observation, mon_params, mon_state, noise)
+        self._compiled.add(compile_key)
         out = jax.device_get(out)
         model_ms = (time.monotonic() - start) * 1000
         if self._monitor_active:
@@ -281,6 +289,21 @@ class MonitoredPolicy(_policy.BasePolicy):
                            for a in out["samples"]]
                 keys["safe/samples/actions"] = np.stack(samples).astype(np.float32)
         return keys
+
+
+def _with_signature_defaults(model, kind, sample_kwargs: dict) -> dict:
+    """Fill the static sampling sizes from the model's own ``sample_actions`` defaults, so the feature
+    sampler runs exactly what ``Policy.infer`` would (a subclass may change them)."""
+    name = "num_steps" if kind == "pi0" else "max_decoding_steps"
+    if name not in sample_kwargs:
+        default = inspect.signature(type(model).sample_actions).parameters[name].default
+        if not isinstance(default, int):
+            raise guards.OpenpiVersionError(f"{type(model).__name__}.sample_actions has no int default for {name}")
+        sample_kwargs[name] = default
+    for k in ("num_steps", "max_decoding_steps"):
+        if k in sample_kwargs and not isinstance(sample_kwargs[k], int):
+            sample_kwargs[k] = int(sample_kwargs[k])
+    return sample_kwargs
 
 
 def _resolve_vocab(entropy_vocab, model):

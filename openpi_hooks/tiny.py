@@ -52,9 +52,11 @@ from openpi.models import siglip as _siglip
 from openpi.models import tokenizer as _tokenizer
 from openpi.policies import libero_policy as _libero_policy
 from openpi.policies import policy as _policy
+from openpi_hooks.jax_cache import persistent_cache_disabled  # noqa: F401  (re-exported for tests/benchmarks)
 
 TINY_SIGLIP_VARIANT = "mu/32"
 TINY_VOCAB_SIZE = 1024
+TINY_DECODING_STEPS = 16
 _PATCH_LOCK = threading.Lock()  # module-attribute swaps below are process-global
 
 
@@ -135,6 +137,11 @@ class TinyPi0FAST(_pi0_fast.Pi0FAST):
         siglip_shim = types.SimpleNamespace(Module=module)
         with _PATCH_LOCK, _swap_attr(_pi0_fast, "_gemma", gemma_shim), _swap_attr(_pi0_fast, "_siglip", siglip_shim):
             super().__init__(config, rngs)
+
+    def sample_actions(self, rng, observation, *, max_decoding_steps: int = TINY_DECODING_STEPS, temperature: float = 0.0):
+        # openpi's Policy jits sample_actions without static args, so a decoding budget passed through
+        # sample_kwargs would be traced; a tiny default here keeps `Policy.infer` working and fast.
+        return super().sample_actions(rng, observation, max_decoding_steps=max_decoding_steps, temperature=temperature)
 
 
 def make_tiny_pi0_fast(
@@ -326,7 +333,6 @@ def make_tiny_libero_policy(
         ]
         model_outputs = [_transforms.ExtractFASTActions(tok, action_horizon=cfg.action_horizon, action_dim=cfg.action_dim)]
         model_type = _model.ModelType.PI0_FAST
-        sample_kwargs = {"max_decoding_steps": 16, **(sample_kwargs or {})}
     else:
         raise ValueError(f"unknown tiny model kind {kind!r}; expected 'pi0' or 'pi0_fast'")
     policy = _policy.Policy(
@@ -368,24 +374,3 @@ def _replace(obs: _model.Observation, **kw) -> _model.Observation:
     return dataclasses.replace(obs, **kw)
 
 
-
-@contextlib.contextmanager
-def persistent_cache_disabled():
-    """Compile inside this block without JAX's persistent compilation cache.
-
-    Measured here (jax/jaxlib 0.5.3, XLA:CPU): an executable of π0-FAST's decoding loop *loaded from*
-    the persistent cache runs its ``lax.while_loop`` zero times (all-zero tokens), while a fresh
-    compile of the same program is correct; π0's loop is unaffected. The trigger is a loop condition
-    that reads a value computed from the decoded tokens (openpi's ``all_eos``). Tests and benchmarks
-    compile π0-FAST programs inside this block. Uses jax's private ``compilation_cache.reset_cache``.
-    """
-    from jax._src import compilation_cache as _cc
-
-    old = jax.config.jax_enable_compilation_cache
-    jax.config.update("jax_enable_compilation_cache", False)
-    _cc.reset_cache()
-    try:
-        yield
-    finally:
-        jax.config.update("jax_enable_compilation_cache", old)
-        _cc.reset_cache()

@@ -56,14 +56,15 @@ def _obs(seed=0, **extra):
 
 
 def test_actions_identical_to_the_plain_openpi_policy(policy, base_policy):
-    """Same RNG stream (a fresh Policy with the same seed) -> the same actions, through all transforms."""
-    plain = tiny.make_tiny_libero_policy("pi0", seed=0)
-    monitored = MonitoredPolicy(tiny.make_tiny_libero_policy("pi0", seed=0), monitor=policy.monitor)
-    for seed in range(2):
-        want = plain.infer(_obs(seed))["actions"]
-        got = monitored.infer(_obs(seed))["actions"]
-        np.testing.assert_array_equal(got, want)
-        assert got.shape == (10, 7) and got.dtype == want.dtype
+    """Same RNG state -> the same actions as openpi's own Policy.infer, through all transforms: the
+    monitored policy snapshots the Policy's RNG at construction, so both take the same first split."""
+    monitored = MonitoredPolicy(base_policy, monitor=policy.monitor)
+    want = base_policy.infer(_obs(5))["actions"]
+    got = monitored.infer(_obs(5))["actions"]
+    np.testing.assert_array_equal(got, want)
+    assert got.shape == (10, 7) and got.dtype == want.dtype
+    # the next call draws a new key: different actions for the same observation
+    assert not np.array_equal(monitored.infer(_obs(5))["actions"], got)
 
 
 def test_client_gets_actions_and_safe_keys(server, monitor):
@@ -160,8 +161,9 @@ def test_fast_policy_emits_token_keys_and_samples():
     base = tiny.make_tiny_libero_policy("pi0_fast", seed=0)
     mon = monitor_lib.Monitor.random("pi0fast/encoded:token=last", 64, kind="mlp", band_len=BAND_LEN, hidden=8)
     mp = MonitoredPolicy(base, monitor=mon, num_samples=2)
-    with tiny.persistent_cache_disabled():
-        out = mp.infer(_obs(**{"safe/return_features": True, "safe/episode_id": "f"}))
+    # no cache workaround here: MonitoredPolicy itself compiles FAST programs past the CPU persistent
+    # cache (a cached loop would return all-zero tokens and an all-False mask)
+    out = mp.infer(_obs(**{"safe/return_features": True, "safe/episode_id": "f"}))
     assert out["actions"].shape == (4, 7) and out["actions"].dtype == np.float32
     assert set(mp.feature_set.names) == {"pi0fast/pre_logits:token=mean", "pi0fast/encoded:token=last"}
     for name in mp.feature_set.names:
