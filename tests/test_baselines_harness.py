@@ -156,3 +156,17 @@ def test_cli_on_a_store(tmp_path):
     assert not res["methods"]["action_var"]["applies"]
     assert res["methods"]["mahalanobis"]["per_seed"][0]["n_configs"] == 4
     assert (tmp_path / "out" / "table.md").read_text().count("| – | – |") == 1
+
+
+def test_report_rows_feed_the_safe_report_table(full_run, batch):
+    from safe_jax import report
+
+    bare = dataclasses.replace(batch, extras={})
+    res = harness.run_baselines(bare, seeds=(0,), methods="max_prob,knn_cosine", alpha=0.15, options=FAST, log=None)
+    rows = harness.report_rows(res, alpha=0.15)
+    assert set(rows) == {"Max prob.", "Cosine dist. k-NN"}
+    table = report.markdown_table(rows, alpha=0.15, data_note="")
+    assert "| Max prob. | – | – |" in table
+    knn = rows["Cosine dist. k-NN"]["summary"]
+    assert knn["auc_seen"]["n"] == 1 and "cp_unseen_bal_acc@0.15" in knn
+    assert 0.15 in res["alphas"] or any(abs(a - 0.15) < 1e-9 for a in res["alphas"])

@@ -13,6 +13,7 @@ from safe_jax.baselines.harness import (
     evaluate_method,
     format_table,
     plot_cp_curves,
+    report_rows,
     run_baselines,
     save_report,
     summarize,
@@ -21,5 +22,5 @@ from safe_jax.baselines.registry import BASELINE_EXTRAS, BASELINES, BY_KEY, Base
 
 __all__ = [
     "BASELINES", "BASELINE_EXTRAS", "BY_KEY", "Baseline", "BaselineOptions", "DEFAULT_ALPHAS", "add_rows",
-    "evaluate_method", "format_table", "plot_cp_curves", "run_baselines", "save_report", "select", "summarize",
+    "evaluate_method", "format_table", "plot_cp_curves", "report_rows", "run_baselines", "save_report", "select", "summarize",
 ]

@@ -25,12 +25,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from safe_jax import conformal, metrics, splits
+from safe_jax import conformal, evaluate, metrics, splits
 from safe_jax.baselines import registry
 from safe_jax.baselines.common import cumsum_scores
 from safe_jax.store import RolloutBatch
 
-DEFAULT_ALPHAS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
+# the same α grid and operating point as SAFE's protocol, so rows are comparable
+DEFAULT_ALPHAS = tuple(evaluate.DEFAULT_ALPHAS)
+DEFAULT_ALPHA = evaluate.ProtocolConfig.alpha
 CP_KEYS = ("tpr", "tnr", "fpr", "bal_acc", "t_det")
 NOT_APPLICABLE = "–"
 
@@ -74,7 +76,7 @@ def _cp(seen: RolloutBatch, s_seen: np.ndarray, unseen: RolloutBatch, s_unseen: 
     ok = seen.labels == 0
     if ok.sum() < 4:
         return None
-    bands = conformal.calibrate(s_seen[ok], seen.lengths[ok], alphas, seed=seed)
+    bands = conformal.calibrate(s_seen[ok], seen.lengths[ok], alphas, seed=seed, length=s_seen.shape[1])
     m = metrics.cp_metrics(
         jnp.asarray(s_unseen), jnp.asarray(unseen.mask), jnp.asarray(unseen.lengths), jnp.asarray(unseen.labels),
         jnp.asarray(bands.upper),
@@ -154,13 +156,17 @@ def run_baselines(
     methods: str | Sequence[str] = "all",
     alphas: Sequence[float] = DEFAULT_ALPHAS,
     *,
+    alpha: float | None = None,
     options: registry.BaselineOptions = registry.BaselineOptions(),
     log: Callable[[str], None] | None = print,
 ) -> dict:
     """Every selected baseline over every seed's task split; see the module docstring.
 
+    ``alpha`` (optional) is added to ``alphas`` so that :func:`report_rows` can report it.
     A method that does not apply to the data (no token stats, samples or chunk overlap)
     gets ``{"applies": False, "reason": ...}`` and is shown as "–"."""
+    if alpha is not None and not np.isclose(np.asarray(alphas), alpha).any():
+        alphas = tuple(sorted([*alphas, float(alpha)]))
     batches = _as_feature_dict(batch)
     ref = next(iter(batches.values()))
     ref.require_both_classes("baseline evaluation")
@@ -202,6 +208,30 @@ def add_rows(results: dict, key: str, name: str, group: str, per_seed: Sequence[
         **summarize(per_seed),
     }
     return results
+
+
+def report_rows(results: dict, alpha: float = DEFAULT_ALPHA) -> dict[str, dict]:
+    """The baselines as extra rows for :func:`safe_jax.report.write_report`: per method name,
+    ``summary`` with ``auc_seen`` / ``auc_unseen`` and ``cp_unseen_<m>@<α>`` (mean ± std over
+    seeds; empty = "–"), and ``cp_unseen_curve`` (bal-acc / T-det per α, mean over seeds)."""
+    empty = metrics.mean_std([])
+    rows = {}
+    for key, r in results["methods"].items():
+        summary = {"auc_seen": r.get("seen", empty), "auc_unseen": r.get("unseen", empty)}
+        row = {"key": key, "group": r["group"], "applies": r["applies"], "summary": summary}
+        cps = [p["cp"] for p in r.get("per_seed", []) if p.get("cp")]
+        if cps:
+            ai = int(np.argmin(np.abs(np.asarray(cps[0]["alphas"]) - alpha)))
+            a = cps[0]["alphas"][ai]
+            for m in ("tpr", "tnr", "bal_acc", "t_det"):
+                summary[f"cp_unseen_{m}@{a:g}"] = metrics.mean_std([c[m][ai] for c in cps])
+            row["cp_unseen_curve"] = {"alphas": r["cp"]["alphas"], "t_det": r["cp"]["t_det"], "bal_acc": r["cp"]["bal_acc"]}
+        if not r["applies"]:
+            row["reason"] = r["reason"]
+        else:
+            row["per_seed"] = [{k: p[k] for k in ("seed", "config", "seen_auc", "unseen_auc")} for p in r["per_seed"]]
+        rows[r["name"]] = row
+    return rows
 
 
 # ----------------------------------------------------------------------------- reporting
