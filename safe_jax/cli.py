@@ -162,13 +162,13 @@ def cmd_calibrate(a: Calibrate) -> Path:
     return a.detector
 
 
-def _baseline_rows(batch, seeds, alpha):
-    try:
-        from safe_jax.baselines import harness
-    except ImportError as e:  # pragma: no cover - the baselines ship with safe_jax
-        print(f"baselines unavailable: {e}")
-        return {}
-    return harness.run_baselines(batch, seeds=tuple(seeds), alpha=alpha)
+def _baseline_rows(batch, seeds, alpha, out: Path):
+    """Every Table 1 baseline under the same splits; their own report goes to ``out/baselines``."""
+    from safe_jax.baselines import harness
+
+    results = harness.run_baselines(batch, seeds=tuple(seeds), methods="all", alpha=alpha)
+    harness.save_report(results, out / "baselines")
+    return harness.report_rows(results, alpha)
 
 
 def run_evaluation(batch, out: Path, *, models, seeds, lrs, l2s, epochs, alpha, baselines: bool, store_name: str,
@@ -177,7 +177,7 @@ def run_evaluation(batch, out: Path, *, models, seeds, lrs, l2s, epochs, alpha, 
 
     pcfg = _protocol(models, seeds, lrs, l2s, epochs, alpha, lstm_epochs)
     results = evaluate.run_protocol(batch, pcfg)
-    extra = _baseline_rows(batch, seeds, alpha) if baselines else None
+    extra = _baseline_rows(batch, seeds, alpha, out) if baselines else None
     payload = report.write_report(out, results, batch, alpha=alpha, store=store_name, extra_rows=extra)
     print((out / "table.md").read_text())
     print(f"wrote {out}/metrics.json, table.md and {len(payload['plots'])} plots")

@@ -71,16 +71,19 @@ def generate(cfg: SyntheticConfig = SyntheticConfig()):
                 + rng.normal(size=(T, cfg.dim))
                 + (cfg.signal * 3.0 * ramp + wander)[:, None] * fail_dir
             )
-            jitter = 0.05 + 0.25 * ramp  # failing policies act erratically
+            # failing policies act erratically, some much more than others: the action / token
+            # uncertainty signals are real but noisier than the planted feature drift
+            gain = rng.uniform(0.0, 1.0) * ramp
+            jitter = 0.05 + 0.15 * gain
             actions = base_action[None] * (1 + 0.2 * np.sin(phase))[:, None, None] + rng.normal(
                 size=(T, cfg.action_horizon, cfg.action_dim)
             ) * jitter[:, None, None]
             samples = actions[:, None] + rng.normal(size=(T, cfg.samples, cfg.action_horizon, cfg.action_dim)) * (
-                0.05 + 0.2 * ramp
+                0.05 + 0.1 * gain
             )[:, None, None, None]
             n_tok = rng.integers(cfg.tokens // 2, cfg.tokens + 1, size=T)
             tok_mask = np.arange(cfg.tokens)[None, :] < n_tok[:, None]
-            unc = 0.3 + 0.8 * ramp
+            unc = 0.3 + 0.3 * gain
             logprob = -np.abs(rng.normal(size=(T, cfg.tokens))) * unc[:, None]
             entropy = np.abs(rng.normal(loc=1.0, size=(T, cfg.tokens))) * unc[:, None]
             meta = {
