@@ -139,8 +139,7 @@ def test_objects_stay_on_the_table_during_the_wait_steps_task0(env10):
     assert mujoco.__version__ == "3.2.3", "LIBERO physics is validated with mujoco 3.2.3 (openpi's pin)"
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("task_id", [1, 7])
+@pytest.mark.parametrize("task_id", [1, 7])  # with mujoco 3.17 objects of tasks 0, 1 and 7 fly off
 def test_objects_stay_on_the_table_during_the_wait_steps(task_id):
     with LiberoEnv(suite_tasks("libero_10")[task_id], cameras=False) as env:
         _settling_check(env)
