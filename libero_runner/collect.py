@@ -253,7 +253,7 @@ def run_items(
     try:
         for item in items:
             if env is not None and env_task != item.task.task_id:
-                env.close()
+                _close_quietly(env)
                 env = None
             attempt = f"{args.suite}/{item.key}#{os.getpid()}.{time.time_ns() % 10**9}"
             if env is None:
@@ -273,7 +273,7 @@ def run_items(
                     protocol=protocol, episode_id=attempt, video=args.video,
                 )
                 if result.meta.get("error_source") == "env":
-                    env.close()  # its state is unknown after a fault: rebuild it for the next episode
+                    _close_quietly(env)  # its state is unknown after a fault: rebuild it for the next episode
                     env = None
             meta = _episode_meta(args, item, result, policy)
             if args.video and result.frames:
@@ -287,10 +287,17 @@ def run_items(
                 )
     finally:
         if env is not None:
-            env.close()
+            _close_quietly(env)
         close = getattr(policy, "close", None)
         if close is not None:
             close()
+
+
+def _close_quietly(env) -> None:
+    try:
+        env.close()
+    except Exception:  # a broken env may fail to free its GL context too; the episode is already recorded
+        pass
 
 
 # ----------------------------------------------------------------------------- progress
