@@ -66,12 +66,21 @@ def run_merge(args: MergeArgs) -> int:
     return 0
 
 
+def _exit_on_failure(code: int) -> int:
+    # a failed or interrupted run must reach the shell as a non-zero status whoever dispatches us
+    if code:
+        raise SystemExit(code)
+    return 0
+
+
 def collect_main(argv: Sequence[str] | None = None) -> int:
-    return run_collect(tyro.cli(CollectArgs, args=argv))
+    """`safe-jax collect ...`: returns 0, or raises SystemExit(1 | 130)."""
+    return _exit_on_failure(run_collect(tyro.cli(CollectArgs, args=argv)))
 
 
 def merge_main(argv: Sequence[str] | None = None) -> int:
-    return run_merge(tyro.cli(MergeArgs, args=argv))
+    """`safe-jax merge ...`: returns 0, or raises SystemExit(1)."""
+    return _exit_on_failure(run_merge(tyro.cli(MergeArgs, args=argv)))
 
 
 def main(argv: Sequence[str] | None = None) -> None:

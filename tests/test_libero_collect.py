@@ -278,6 +278,15 @@ def test_unreachable_server_fails_after_bounded_retries(tmp_path):
     assert r.returncode == 1 and "could not connect to the policy server at ws://127.0.0.1:9" in r.stderr
 
 
+def test_safe_jax_entry_point_reports_failure_in_its_exit_status(tmp_path):
+    exe = Path(sys.executable).with_name("safe-jax")
+    if not exe.exists():
+        pytest.skip("the safe-jax console script is not installed")
+    r = subprocess.run([str(exe), "collect", "--suite", "libero_11", "--out", str(tmp_path)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 1 and "unknown suite 'libero_11'" in r.stderr
+
+
 def test_video_has_one_frame_per_query_plus_the_last(tmp_path):
     pytest.importorskip("imageio_ffmpeg")
     import imageio.v2 as imageio
