@@ -1,0 +1,58 @@
+"""The latency benchmark (figures 1 and 2) runs on the tiny models and writes well-formed results
+with every variant. No timing is asserted."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("openpi")
+
+from benchmarks import latency  # noqa: E402
+
+pytestmark = pytest.mark.openpi
+
+
+def _run(out, **kw):
+    latency.main(latency.Args(out=out, size="tiny", num_samples=2, fast_decoding_steps=8, warmup=0, reps=1,
+                              monitor_reps=2, **kw))
+    return json.loads((out / "latency.json").read_text())
+
+
+def _check_variants(r, want, detectors):
+    assert set(r["timings"]) == want
+    assert set(r["overhead_vs_plain"]) == want - {"plain"}
+    for t in r["timings"].values():
+        assert len(t["samples_ms"]) == 1 and np.isfinite(t["median_ms"]) and t["median_ms"] > 0
+    assert set(r["monitor_step_alone"]) == set(detectors)
+    # parameter counts are read off the model, not stated
+    assert r["params"]["total"] > r["params"]["siglip"] > 0
+    assert r["k_samples"]["k"] == 2
+
+
+def test_latency_benchmark_writes_every_variant(tmp_path):
+    # π0: every variant (its programs come from the persistent cache after the first run)
+    data = _run(tmp_path / "pi0", models=("pi0",), detectors=("mlp", "lstm"))
+    assert data["machine"]["cores"] >= 1 and data["size"] == "tiny"
+    r = data["models"]["pi0"]
+    _check_variants(r, {"plain", "features", "fused_mlp", "separate_mlp", "fused_lstm", "separate_lstm", "samples_k2",
+                        "fused_mlp_k2"}, ("mlp", "lstm"))
+    assert set(r["fusion_saves_ms"]) == {"mlp", "lstm"}
+    assert r["sample_kwargs"] == {"num_steps": 10} and r["feature_dim"] == 64
+    md = (tmp_path / "pi0" / "latency.md").read_text()
+    assert "| fused_mlp |" in md and "| samples_k2 |" in md
+
+    # π0-FAST compiles every program afresh on CPU (see openpi_hooks.jax_cache): a smaller set
+    data = _run(tmp_path / "fast", models=("pi0_fast",), detectors=("lstm",), fused_k=False, separate=False)
+    fast = data["models"]["pi0_fast"]
+    _check_variants(fast, {"plain", "features", "fused_lstm", "samples_k2"}, ("lstm",))
+    assert fast["sample_kwargs"]["max_decoding_steps"] == 8
+    # the timed decode loop really ran (a cache-loaded FAST loop on CPU runs zero iterations)
+    assert 1 <= fast["sanity"]["decoded_tokens"] <= 8 and fast["sanity"]["nonzero_tokens"] >= 1
+
+
+def test_latency_benchmark_rejects_bad_settings(tmp_path):
+    with pytest.raises(ValueError, match="reps"):
+        latency.main(latency.Args(out=tmp_path, reps=0))
+    with pytest.raises(ValueError, match="no model"):
+        latency.main(latency.Args(out=tmp_path, models=()))
