@@ -29,7 +29,7 @@ $(VENV)/.core: pyproject.toml | $(BIN)/python
 
 # Offscreen MuJoCo rendering on a CPU machine goes through Mesa's EGL.
 sysdeps:
-	@if ! ldconfig -p | grep -q libEGL_mesa; then \
+	@if ! ldconfig -p | grep -q libEGL_mesa || ! ls /usr/lib/*/dri/swrast_dri.so >/dev/null 2>&1; then \
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 >/dev/null; \
 	  else echo "warning: Mesa EGL missing; install libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 for LIBERO rendering"; fi; fi
 

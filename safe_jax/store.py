@@ -263,11 +263,15 @@ def pad_stack(seqs: Sequence[np.ndarray], length: int | None = None, dtype=None)
     return out
 
 
-def available_features(root: str | os.PathLike) -> list[str]:
-    """Feature names present in *every* episode of the store."""
-    recs = read_manifest(root)
+def available_features(root: str | os.PathLike, *, include_errors: bool = False) -> list[str]:
+    """Feature names present in *every* episode of the store (by default every episode that did
+    not end in an environment error: those may have no policy steps at all)."""
+    return _common_features([r for r in read_manifest(root) if include_errors or not r.get("error")], root)
+
+
+def _common_features(recs: Sequence[dict], root) -> list[str]:
     if not recs:
-        raise StoreError(f"store {root} holds no episodes")
+        raise StoreError(f"store {root} holds no (error-free) episodes")
     common = set(recs[0].get("features", []))
     for r in recs[1:]:
         common &= set(r.get("features", []))
@@ -291,7 +295,7 @@ def load_rollouts(
     recs = [r for r in read_manifest(root) if include_errors or not r.get("error")]
     if not recs:
         raise StoreError(f"store {root} holds no (error-free) episodes")
-    names = available_features(root)
+    names = _common_features(recs, root)
     if feature is None:
         if len(names) != 1:
             raise StoreError(f"store {root} has features {names}; choose one with feature=")

@@ -78,8 +78,6 @@ def test_websocket_collection_survives_server_error_replies(tmp_path, server):
         assert recs[key]["server_features"] == [RandomPolicy.FEATURE]
 
 
-@pytest.mark.xfail(strict=True, reason="safe_jax.store.available_features also counts errored episodes "
-                   "(which may have no features); reported to the store's owner")
 def test_store_with_policy_error_episodes_loads_the_clean_ones(tmp_path, server):
     args = CollectArgs(out=tmp_path, suite="fake", sim="fake", episodes_per_task=1, max_steps=10, quiet=True,
                        policy=PolicySpec(url=server))
