@@ -23,6 +23,8 @@ LAZY_COMMANDS = {
     "collect": ("libero_runner.cli", "collect_main", "the libero extra: pip install 'safe-jax[libero]'"),
     "merge": ("libero_runner.cli", "merge_main", "the libero extra"),
     "organism": ("libero_runner.organism.cli", "main", "the openpi and libero extras"),
+    # pure safe_jax, but with its own tyro CLI (every baseline grid over a store)
+    "baselines": ("safe_jax.baselines.cli", "main", "nothing beyond safe_jax"),
 }
 
 
@@ -88,7 +90,7 @@ class Demo:
     models: tuple[Literal["mlp", "lstm"], ...] = ("mlp", "lstm")
     epochs: int = 300
     """fewer than the paper's 1000 so the demo fits minutes on 2 CPU cores"""
-    lstm_epochs: int = 100
+    lstm_epochs: int = 60
     """SAFE-LSTM's recurrence dominates CPU time; it converges in far fewer epochs here"""
     lrs: tuple[float, ...] = (1e-3, 3e-3)
     l2s: tuple[float, ...] = (1e-2,)
@@ -195,14 +197,9 @@ def cmd_evaluate(a: Evaluate) -> dict:
 
 def _baseline_extras(store: Path) -> tuple[str, ...]:
     """The optional per-step arrays every episode of the store has (what the baselines can use)."""
-    from safe_jax.store import EPISODE_DIR, read_episode, read_manifest
+    from safe_jax.baselines.cli import extras_in_every_episode
 
-    recs = read_manifest(store)
-    if not recs:
-        return ()
-    _, arrays = read_episode(Path(store) / EPISODE_DIR / f"{recs[0]['key']}.npz")
-    wanted = ("actions", "token/logprob", "token/entropy", "token/mask", "samples/actions")
-    return tuple(k for k in wanted if k in arrays)
+    return tuple(extras_in_every_episode(store))
 
 
 def _evaluate_checkpoint(a: Evaluate) -> dict:

@@ -23,9 +23,9 @@ from safe_jax.baselines.learned_ood import OODConfig
 
 def extras_in_every_episode(root: str | os.PathLike, wanted: Sequence[str] = registry.BASELINE_EXTRAS) -> list[str]:
     """Which of ``wanted`` every episode file of the store holds (reads only the archive index)."""
-    recs = store.read_manifest(root)
+    recs = [r for r in store.read_manifest(root) if not r.get("error")]  # as load_rollouts reads it
     if not recs:
-        raise store.StoreError(f"store {root} holds no episodes")
+        raise store.StoreError(f"store {root} holds no (error-free) episodes")
     common = set(wanted)
     for r in recs:
         with np.load(Path(root) / store.EPISODE_DIR / f"{r['key']}.npz", allow_pickle=False) as z:
