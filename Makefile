@@ -45,12 +45,13 @@ venv-all: $(VENV)/.all
 demo: $(VENV)/.core
 	$(BIN)/safe-jax demo --out runs/demo
 
+# Everything, the slow end-to-end tests included (what CI runs).
 test: $(VENV)/.all
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -m "slow or not slow" --durations=15 $(PYTEST_ARGS)
 
-# Everything but the slow end-to-end tests (the development loop).
+# The default run without the slow end-to-end tests (the development loop).
 test-fast: $(VENV)/.all
-	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) runs .cache
