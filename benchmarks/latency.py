@@ -163,7 +163,7 @@ def bench_model(kind: Kind, args: Args) -> dict:
     create_s = time.perf_counter() - t0
     counts = param_counts(model)
     mem_after_create = _rss_gib()
-    print(f"[{kind}/{args.size}] {counts['total'] / 1e9:.3f} B params {counts['dtypes']}, created in {create_s:.1f} s, "
+    print(f"[{kind}/{args.size}] {_count(counts['total'])} params {counts['dtypes']}, created in {create_s:.1f} s, "
           f"{mem_after_create}", flush=True)
 
     if kind == "pi0":
