@@ -70,8 +70,9 @@ class ExpertConfig:
     """cap while near the object (descend, lower): fast moves there knock objects over"""
     safe_height: float = 0.22
     """grip-site height for horizontal travel to the object (above every object's top)"""
-    grasp_depth: float = 0.045
-    """finger pads this far below the object's top (capped by the floor clearance below)"""
+    grasp_depth: float = 0.03
+    """finger pads this far below the object's top (capped by the floor clearance below); deeper
+    and the hand itself lands on a tall object's top"""
     min_pad_height: float = 0.014
     """lowest finger-pad centre above the floor (flat objects)"""
     rim_clearance: float = 0.04
@@ -246,10 +247,8 @@ class PickPlaceExpert:
     def _goto(self, pos, R, target, yaw, grip, speed) -> np.ndarray:
         c = self.config
         a = np.zeros(7)
-        a[:3] = c.pos_gain * (np.asarray(target) - pos) / POS_SCALE
-        peak = np.abs(a[:3]).max()
-        if peak > speed:
-            a[:3] *= speed / peak  # keep the direction, cap the speed
+        # per-axis cap: a long vertical move must not shrink the horizontal correction with it
+        a[:3] = np.clip(c.pos_gain * (np.asarray(target) - pos) / POS_SCALE, -speed, speed)
         err = rotation_to_axis_angle(grip_target(yaw) @ R.T)
         a[3:6] = np.clip(c.rot_gain * err / ROT_SCALE, -1.0, 1.0)
         a[6] = grip
@@ -283,8 +282,11 @@ class PickPlaceExpert:
                 if xy_err < c.xy_tolerance and yaw_err < c.yaw_tolerance and abs(pos[2] - z) < 0.03 or timed_out:
                     self._next(Phase.DESCEND)
                 return self._goto(pos, R, [*plan.center, z], plan.yaw, -1.0, c.max_speed)
-            # DESCEND: keep tracking the grasp point; slow down near the object
+            # DESCEND: keep tracking the grasp point; slow down near the object, and do not go
+            # below the object's top before the fingers are centred on it (they would land on it)
             near = pos[2] - grasp_z < 0.05
+            if xy_err > c.xy_tolerance * 2 and pos[2] - FINGER_BELOW_SITE < plan.top + 0.02:
+                grasp_z = max(grasp_z, pos[2])
             stalled = near and self._stalled(pos)  # resting on the object's rim or the floor
             if abs(pos[2] - grasp_z) < c.z_tolerance or stalled or timed_out:
                 self._grasp_z = grasp_z
@@ -346,7 +348,7 @@ class PickPlaceExpert:
         """The object is not moving up with the hand: it slipped out or was never grasped."""
         lifted_hand = pos[2] - self._grasp_z
         lifted_obj = bottom - self._bottom_at_grasp
-        return lifted_hand > 0.04 and lifted_obj < lifted_hand - 0.03
+        return lifted_hand > 0.04 and lifted_obj < lifted_hand - 0.05
 
     def noisy(self, action: np.ndarray) -> np.ndarray:
         """``action`` with the configured Gaussian noise on the arm dimensions (the gripper
