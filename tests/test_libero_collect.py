@@ -365,7 +365,9 @@ def test_kill9_then_resume_equals_an_uninterrupted_run(tmp_path, workers):
 def test_ctrl_c_keeps_finished_episodes_and_resumes(tmp_path):
     out = tmp_path / "s"
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    proc = subprocess.Popen([sys.executable, "-m", "libero_runner.cli", *FAKE_CLI, "--out", str(out)], cwd=REPO,
+    # slower steps than FAKE_CLI: the interrupt must land mid-collection even on a loaded machine
+    slow = [a if a != "0.01" else "0.1" for a in FAKE_CLI]
+    proc = subprocess.Popen([sys.executable, "-m", "libero_runner.cli", *slow, "--out", str(out)], cwd=REPO,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_for_episodes(out, 2, proc)
     proc.send_signal(signal.SIGINT)
