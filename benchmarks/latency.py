@@ -75,8 +75,10 @@ class Args:
     reps: int = 7
     monitor_reps: int = 200
     """repetitions of the monitor step alone"""
-    param_dtype: Literal["bfloat16", "float32"] = "bfloat16"
-    """full size only: dtype the random parameters are created in"""
+    param_dtype: Literal["auto", "bfloat16", "float32"] = "auto"
+    """full size only: dtype of the random parameters; auto = bfloat16 (openpi's inference dtype) on an
+    accelerator, float32 on a CPU, where XLA upcasts every bf16 weight to f32 inside the program (full
+    π0: 6.0 GiB of bf16 arguments + 10.4 GiB of temporaries, vs 12.1 + 0.7 GiB with f32 parameters)"""
     seed: int = 0
     name: str | None = None
     """output file stem; default ``latency`` (tiny) or ``latency_full``"""
@@ -85,10 +87,20 @@ class Args:
 # ----------------------------------------------------------------------------- models
 
 
+_RNG_CHUNK = 1 << 24  # elements drawn at once: a 1.2 G-element Gemma MLP weight in one draw needs > 20 GB of f32 temporaries
+
+
 @functools.partial(jax.jit, static_argnums=(1, 2))
 def _normal(key, shape, dtype, std):
-    # drawn in f32 then cast: one program per leaf shape, no f32 copy of the whole model
-    return (jax.random.normal(key, shape, jnp.float32) * std).astype(dtype)
+    """N(0, std²) in ``dtype``, drawn in f32 a block of leading-axis rows at a time (``lax.map``), so the
+    only full-size buffer is the ``dtype`` result."""
+    row = int(np.prod(shape[1:])) if len(shape) > 1 else 1
+    if len(shape) < 2 or shape[0] * row <= _RNG_CHUNK:
+        return (jax.random.normal(key, shape, jnp.float32) * std).astype(dtype)
+    n = shape[0]
+    block = max(d for d in range(1, min(n, max(1, _RNG_CHUNK // row)) + 1) if n % d == 0)  # rows per draw
+    draw = lambda k: (jax.random.normal(k, (block, *shape[1:]), jnp.float32) * std).astype(dtype)  # noqa: E731
+    return jax.lax.map(draw, jax.random.split(key, n // block)).reshape(shape)
 
 
 def make_model(kind: Kind, size: str, seed: int, param_dtype: str):
@@ -103,7 +115,8 @@ def make_model(kind: Kind, size: str, seed: int, param_dtype: str):
     abstract = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
     graphdef, state = nnx.split(abstract)
     flat = state.flat_state()
-    keys = jax.random.split(jax.random.key(seed), len(flat))
+    # XLA's RngBitGenerator ("rbg") draws ~5× faster than threefry on a CPU (full π0 created in ~2 min, not ~4)
+    keys = jax.random.split(jax.random.key(seed, impl="rbg"), len(flat))
     for key, (path, var) in zip(keys, flat.items(), strict=True):
         shape, name = var.value.shape, str(path[-1])
         dtype = jnp.dtype(param_dtype)
@@ -152,13 +165,17 @@ def _jitted_core(mp):
 
 def bench_model(kind: Kind, args: Args) -> dict:
     from openpi.policies import policy as _policy
+    from openpi.shared import array_typing as at
     from openpi_hooks import features as hook_features
     from openpi_hooks import jax_cache, tiny
     from openpi_hooks.policy import MonitoredPolicy
     from safe_jax.monitor import Monitor
 
     t0 = time.perf_counter()
-    model, cfg = make_model(kind, args.size, args.seed, args.param_dtype)
+    param_dtype = args.param_dtype
+    if param_dtype == "auto":
+        param_dtype = "float32" if jax.default_backend() == "cpu" else "bfloat16"
+    model, cfg = make_model(kind, args.size, args.seed, param_dtype)
     jax.block_until_ready(nnx.state(model))
     create_s = time.perf_counter() - t0
     counts = param_counts(model)
@@ -219,13 +236,22 @@ def bench_model(kind: Kind, args: Args) -> dict:
     # π0-FAST programs must compile without the CPU persistent cache (see openpi_hooks.jax_cache)
     fresh = jax_cache.persistent_cache_disabled() if jax_cache.needs_fresh_compile(kind) else contextlib.nullcontext()
     with fresh:
+        # XLA's own memory accounting of the plain program: what bounds the model size on this machine
+        t = time.perf_counter()
+        with at.disable_typechecking():  # Lowered rebuilds the Observation with ArgInfo leaves
+            plain_exe = plain.lower(state, rng, obs).compile()
+        compile_plain_s = time.perf_counter() - t
+        ma = plain_exe.memory_analysis()
+        plain_memory_gib = {k: round(getattr(ma, f"{k}_size_in_bytes") / 2**30, 3) for k in ("argument", "temp", "output")} \
+            if ma is not None else None
+        fns["plain"] = lambda: jax.block_until_ready(plain_exe(state, rng, obs))
         first_call_s = {}
         for name, f in fns.items():
             t = time.perf_counter()
             f()
             first_call_s[name] = time.perf_counter() - t
             print(f"[{kind}/{args.size}] first call {name}: {first_call_s[name]:.2f} s", flush=True)
-        sanity = _sanity(kind, plain(state, rng, obs), feat_step(state, rng, obs, None, None)[0])
+        sanity = _sanity(kind, plain_exe(state, rng, obs), feat_step(state, rng, obs, None, None)[0])
         timings = common.interleaved(fns, warmup=args.warmup, reps=args.reps)
     mem_after_run = _rss_gib()
 
@@ -247,6 +273,8 @@ def bench_model(kind: Kind, args: Args) -> dict:
         "feature": feature_name,
         "feature_dim": feature_dim,
         "first_call_s": first_call_s,
+        "compile_plain_s": compile_plain_s,
+        "plain_program_memory_gib": plain_memory_gib,
         "timings": timings,
         "overhead_vs_plain": overhead,
         "plain_spread_pct": 100 * (max(spread) - min(spread)) / base,
@@ -308,7 +336,8 @@ def _markdown(figs: dict) -> str:
             ks = r["k_samples"]
             lines.append(f"- figure 2: K={ks['k']} vmapped samples vs 1: {ks['samples_vs_plain_pct']:+.0f}% "
                          f"(paper: +152% π0, +221% π0-FAST)")
-        lines.append(f"- memory after run: {r['memory_after_run']}; first calls (compile) s: "
+        lines.append(f"- plain program (XLA memory analysis, GiB): {r['plain_program_memory_gib']}; "
+                     f"memory after run: {r['memory_after_run']}; compile plain {r['compile_plain_s']:.1f} s; first calls s: "
                      + ", ".join(f"{n} {s:.1f}" for n, s in r["first_call_s"].items()))
         lines.append("")
     return "\n".join(lines)
