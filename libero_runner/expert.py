@@ -170,9 +170,9 @@ class GraspPlan:
     top: float
 
 
-def plan_grasp(points: np.ndarray, current_yaw: float = 0.0, n_angles: int = 60) -> GraspPlan:
+def plan_grasp(points: np.ndarray, current_yaw: float = 0.0, n_angles: int = 90, tie_m: float = 0.002) -> GraspPlan:
     """Choose the closing direction as the narrowest horizontal width of the object's hull.
-    Directions within 5 mm of the narrowest are equivalent; the one needing least wrist
+    Directions within ``tie_m`` of the narrowest are equivalent; the one needing least wrist
     rotation from ``current_yaw`` wins (round objects then need no rotation at all)."""
     xy = points[:, :2]
     theta = np.arange(n_angles) * (np.pi / n_angles)
@@ -182,7 +182,7 @@ def plan_grasp(points: np.ndarray, current_yaw: float = 0.0, n_angles: int = 60)
     # the fingers close along world y at yaw 0, i.e. along angle pi/2 + yaw
     yaws = theta - np.pi / 2  # in [-pi/2, pi/2)
     turn = np.abs((yaws - current_yaw + np.pi / 2) % np.pi - np.pi / 2)
-    ok = widths <= widths.min() + 0.005
+    ok = widths <= widths.min() + tie_m
     best = int(np.flatnonzero(ok)[np.argmin(turn[ok])])
     ub = u[best]
     vb = np.array([-ub[1], ub[0]])

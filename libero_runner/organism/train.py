@@ -1,0 +1,345 @@
+"""Behaviour cloning of the organism's π0 with openpi's own ``Pi0.compute_loss`` and optax.
+
+Checkpoint directory (the parts openpi reads are in openpi's layout)::
+
+    OUT/
+      organism.json                       model spec + training config (resuming checks it)
+      assets/<suite>/norm_stats.json      openpi normalisation stats (``openpi.shared.normalize``)
+      assets/tokenizer.model              the sentencepiece model the prompts were tokenised with
+      checkpoints/<step>/params           orbax PyTree {"params": ...}: ``openpi.models.model.restore_params`` reads it
+      checkpoints/<step>/train_state      optimizer state (flattened leaves) + step
+
+The step ``s`` uses batch indices from ``default_rng([seed, s])`` and the loss RNG
+``fold_in(key(seed), s)``, so a run stopped and resumed from its last checkpoint computes the
+same parameters as one that never stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import flax.nnx as nnx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from libero_runner.organism import dataset as _dataset
+from libero_runner.organism import model as _model_lib
+
+log = logging.getLogger(__name__)
+
+CONFIG_FILE = "organism.json"
+TOKENIZER_FILE = "tokenizer.model"
+
+
+class TrainError(ValueError):
+    """Training cannot start or resume (mismatched checkpoint, no data); the message says why."""
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    batch_size: int = 16
+    num_steps: int = 2000
+    peak_lr: float = 5e-4
+    warmup_steps: int = 100
+    end_lr_fraction: float = 0.1
+    weight_decay: float = 1e-4
+    clip_norm: float = 1.0
+    augment: bool = False
+    """openpi's training-time image augmentation (random crop / rotation / colour jitter)"""
+    train_embedding: bool = False
+    """also train PaliGemma's 257k-row token embedding (16.5 M of the ~17 M parameters, of which
+    the small tokenizer uses 1024 rows); frozen, prompts keep their random (distinct) embeddings"""
+    seed: int = 0
+
+
+def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
+    schedule = optax.warmup_cosine_decay_schedule(
+        0.0, cfg.peak_lr, cfg.warmup_steps, max(cfg.num_steps, cfg.warmup_steps + 1), cfg.peak_lr * cfg.end_lr_fraction
+    )
+    return optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adamw(schedule, b2=0.95, weight_decay=cfg.weight_decay))
+
+
+def to_observation(batch: dict) -> "_model.Observation":  # noqa: F821
+    """A training batch (uint8 images) -> openpi ``Observation`` (images in [-1, 1]); the third
+    camera slot is a blank with mask False, as ``LiberoInputs`` makes it for π0."""
+    from openpi.models import model as _model
+
+    base = batch["base_0_rgb"]
+    images = {k: batch[k].astype(jnp.float32) / 127.5 - 1.0 for k in _dataset.IMAGE_KEYS}
+    images["right_wrist_0_rgb"] = jnp.zeros(base.shape, jnp.float32)
+    B = base.shape[0]
+    masks = {"base_0_rgb": jnp.ones(B, bool), "left_wrist_0_rgb": jnp.ones(B, bool), "right_wrist_0_rgb": jnp.zeros(B, bool)}
+    return _model.Observation(
+        images=images, image_masks=masks, state=batch["state"],
+        tokenized_prompt=batch["tokens"], tokenized_prompt_mask=batch["token_mask"],
+    )
+
+
+def _is_embedding(path, _value) -> bool:
+    return "input_embedding" in (str(p) for p in path)
+
+
+def split_model(model, train_embedding: bool):
+    """(graphdef, frozen, trainable) states of ``model``."""
+    frozen = _is_embedding if not train_embedding else (lambda path, value: False)
+    return nnx.split(model, frozen, ...)
+
+
+# Measured here (jax 0.5.3, XLA:CPU): an executable *loaded from* JAX's persistent compilation
+# cache draws constant samples from ``jax.random.beta`` (its rejection-sampling while_loop runs
+# zero times), and ``Pi0.compute_loss`` draws its flow-matching times with it: every sample would
+# train at t = 0.636. So training programs are compiled with that cache off, and the jitted
+# functions are reused within a process (lru_cache) so that each compiles once.
+# (A GraphDef is not hashable: the cache is keyed by the specs the graphdef is built from.)
+@functools.lru_cache(maxsize=8)
+def compiled_train_step(spec: _model_lib.ModelSpec, optim: "OptimConfig"):
+    """(graphdef, optimizer, jitted step) for models of ``spec``."""
+    graphdef = _graphdef(spec, optim.train_embedding)
+    tx = make_optimizer(optim)
+    return graphdef, tx, make_train_step(graphdef, tx, optim.augment)
+
+
+def _graphdef(spec: _model_lib.ModelSpec, train_embedding: bool):
+    return split_model(_model_lib.abstract_model(spec), train_embedding)[0]
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_eval_loss(spec: _model_lib.ModelSpec, train_embedding: bool = False):
+    """``eval_loss(params, frozen, batch, rng)`` for the states :func:`split_model` makes."""
+    fn = make_eval_loss(_graphdef(spec, train_embedding))
+
+    def eval_loss(params, frozen, batch, rng):
+        from openpi_hooks.tiny import persistent_cache_disabled
+
+        with persistent_cache_disabled():
+            return fn(params, frozen, batch, rng)
+
+    return eval_loss
+
+
+def make_train_step(graphdef, tx, augment: bool):
+    def loss_fn(params, frozen, batch, rng):
+        model = nnx.merge(graphdef, frozen, params)
+        return jnp.mean(model.compute_loss(rng, to_observation(batch), batch["actions"], train=augment))
+
+    @jax.jit
+    def step(params, opt_state, frozen, batch, rng):
+        loss, grads = jax.value_and_grad(loss_fn)(params, frozen, batch, rng)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss, optax.global_norm(grads)
+
+    return step
+
+
+def make_eval_loss(graphdef):
+    """Mean flow-matching loss without augmentation, for a fixed ``rng`` (deterministic)."""
+
+    @jax.jit
+    def eval_loss(params, frozen, batch, rng):
+        model = nnx.merge(graphdef, frozen, params)
+        return jnp.mean(model.compute_loss(rng, to_observation(batch), batch["actions"], train=False))
+
+    return eval_loss
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def _manager(out: Path, max_to_keep: int = 2):
+    import orbax.checkpoint as ocp
+
+    return ocp.CheckpointManager(
+        (out / "checkpoints").resolve(),
+        item_names=("params", "train_state"),
+        options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+    )
+
+
+def _save(mngr, step: int, params, frozen, opt_state) -> None:
+    import orbax.checkpoint as ocp
+
+    leaves = jax.tree.leaves(opt_state)
+    full = nnx.State.merge(frozen, params)  # openpi's loaders expect every parameter
+    mngr.save(
+        step,
+        args=ocp.args.Composite(
+            params=ocp.args.PyTreeSave({"params": full.to_pure_dict()}),
+            train_state=ocp.args.PyTreeSave({"step": np.int64(step), "opt": {f"{i:05d}": x for i, x in enumerate(leaves)}}),
+        ),
+    )
+    mngr.wait_until_finished()
+
+
+def _restore(mngr, step: int, params, frozen, opt_state):
+    """Restore into the structures of freshly initialised ``params`` / ``frozen`` / ``opt_state``."""
+    import orbax.checkpoint as ocp
+
+    leaves, treedef = jax.tree.flatten(opt_state)
+    as_np = lambda x: np.zeros(x.shape, x.dtype)  # noqa: E731
+    full = nnx.State.merge(frozen, params)
+    target = {
+        "params": {"params": jax.tree.map(as_np, full.to_pure_dict())},
+        "train_state": {"step": np.int64(0), "opt": {f"{i:05d}": as_np(x) for i, x in enumerate(leaves)}},
+    }
+    got = mngr.restore(step, args=ocp.args.Composite(**{k: ocp.args.PyTreeRestore(item=v) for k, v in target.items()}))
+    restored = got["params"]["params"]
+    for state in (params, frozen):
+        state.replace_by_pure_dict(_intersect(restored, state.to_pure_dict()))
+    opt = got["train_state"]["opt"]
+    opt_state = jax.tree.unflatten(treedef, [jnp.asarray(opt[f"{i:05d}"]) for i in range(len(leaves))])
+    return params, frozen, opt_state, int(got["train_state"]["step"])
+
+
+def _intersect(full: dict, like: dict) -> dict:
+    """The sub-tree of ``full`` with the keys of ``like`` (values as jax arrays)."""
+    if not isinstance(like, dict):
+        return jnp.asarray(full)
+    return {k: _intersect(full[k], v) for k, v in like.items()}
+
+
+def load_params(ckpt_dir: Path, step: int | None = None):
+    """(model spec, params as an ``nnx.State``, graphdef, norm stats, tokenizer path) of a trained organism."""
+    ckpt_dir = Path(ckpt_dir)
+    spec, _ = read_config(ckpt_dir)
+    model = _model_lib.abstract_model(spec)
+    graphdef, state = nnx.split(model)
+    mngr = _manager(ckpt_dir)
+    step = mngr.latest_step() if step is None else step
+    if step is None:
+        raise TrainError(f"{ckpt_dir} has no checkpoint yet")
+    from openpi.models import model as _model
+
+    params = _model.restore_params(ckpt_dir / "checkpoints" / str(step) / "params", restore_type=np.ndarray)
+    state.replace_by_pure_dict(jax.tree.map(jnp.asarray, params))
+    suite = json.loads((ckpt_dir / CONFIG_FILE).read_text())["suite"]
+    norm_stats = _model_lib.load_norm_stats(ckpt_dir / "assets" / suite)
+    return spec, graphdef, state, norm_stats, ckpt_dir / "assets" / TOKENIZER_FILE, step
+
+
+def read_config(ckpt_dir: Path) -> tuple[_model_lib.ModelSpec, dict]:
+    path = Path(ckpt_dir) / CONFIG_FILE
+    if not path.exists():
+        raise TrainError(f"{ckpt_dir} is not an organism checkpoint (no {CONFIG_FILE})")
+    cfg = json.loads(path.read_text())
+    return _model_lib.ModelSpec(**cfg["model"]), cfg
+
+
+# ----------------------------------------------------------------------------- training
+
+
+@dataclasses.dataclass
+class TrainResult:
+    step: int
+    losses: list[float]
+    step_times_s: list[float]
+    num_samples: int
+    num_demos: int
+    num_params: int
+    num_trainable: int
+
+
+def train(
+    *,
+    store: Path,
+    out: Path,
+    tasks: tuple[int, ...] | None,
+    spec: _model_lib.ModelSpec = _model_lib.ModelSpec(),
+    optim: OptimConfig = OptimConfig(),
+    suite: str = "libero_object",
+    save_every: int = 250,
+    log_every: int = 25,
+    progress: bool = True,
+    should_stop=lambda: False,
+) -> TrainResult:
+    """Train (or resume training) into ``out``; returns the losses of the steps run now."""
+    out = Path(out)
+    record = {"model": dataclasses.asdict(spec), "optim": dataclasses.asdict(optim), "suite": suite,
+              "tasks": None if tasks is None else sorted(tasks), "store": str(Path(store).resolve())}
+    if (out / CONFIG_FILE).exists():
+        old = json.loads((out / CONFIG_FILE).read_text())
+        # a longer run may continue a shorter one (its lr schedule then follows the new length)
+        same = lambda k: old.get(k) == record.get(k) or (  # noqa: E731
+            k == "optim" and {**old[k], "num_steps": 0} == {**record[k], "num_steps": 0})
+        diff = sorted(k for k in set(old) | set(record) if k != "store" and not same(k))
+        if diff:
+            raise TrainError(f"{out} holds a run with a different {', '.join(diff)}; use a new --out (or the same settings to resume)")
+    t0 = time.perf_counter()
+    data = _dataset.load_training_set(store, spec, tasks=tasks,
+                                      norm_stats=_maybe_norm_stats(out, suite))
+    log.info("training set: %d samples from %d demos (%.1f s)", len(data), len(data.episode_keys), time.perf_counter() - t0)
+    out.mkdir(parents=True, exist_ok=True)
+    _model_lib.save_norm_stats(out / "assets" / suite, data.norm_stats)
+    tok = _model_lib.tokenizer(spec)
+    if not (out / "assets" / TOKENIZER_FILE).exists():
+        shutil.copyfile(_tokenizer_path(tok), out / "assets" / TOKENIZER_FILE)
+    (out / CONFIG_FILE).write_text(json.dumps(record, indent=1, sort_keys=True))
+
+    model = _model_lib.make_model(spec, seed=optim.seed)
+    n_params = _model_lib.param_count(model)
+    graphdef, frozen, params = split_model(model, optim.train_embedding)
+    n_trainable = _model_lib.param_count_state(params)
+    graphdef, tx, step_fn = compiled_train_step(spec, optim)
+    opt_state = tx.init(params)
+    mngr = _manager(out)
+    start = 0
+    if mngr.latest_step() is not None:
+        params, frozen, opt_state, start = _restore(mngr, mngr.latest_step(), params, frozen, opt_state)
+        log.info("resumed from step %d", start)
+    log.info("model: %d parameters, %d trained", n_params, n_trainable)
+    base_key = jax.random.key(optim.seed)
+    losses, times = [], []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=optim.num_steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
+    step = start
+    from openpi_hooks.tiny import persistent_cache_disabled
+
+    try:
+        with persistent_cache_disabled():  # the first step compiles the train step
+            while step < optim.num_steps and not should_stop():
+                idx = np.random.default_rng([optim.seed, step]).integers(0, len(data), optim.batch_size)
+                batch = jax.tree.map(jnp.asarray, data.batch(idx))
+                ts = time.perf_counter()
+                params, opt_state, loss, gnorm = step_fn(params, opt_state, frozen, batch, jax.random.fold_in(base_key, step))
+                loss = float(loss)  # waits for the step
+                times.append(time.perf_counter() - ts)
+                losses.append(loss)
+                step += 1
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{loss:.4f}", s_per_step=f"{times[-1]:.2f}")
+                if step % log_every == 0 or step == optim.num_steps:
+                    recent = losses[-log_every:]
+                    log.info("step %d/%d loss %.4f (mean of last %d) grad-norm %.3f %.2f s/step",
+                             step, optim.num_steps, float(np.mean(recent)), len(recent), float(gnorm), float(np.median(times[-log_every:])))
+                if step % save_every == 0 or step == optim.num_steps:
+                    _save(mngr, step, params, frozen, opt_state)
+    finally:
+        if bar is not None:
+            bar.close()
+        if step > start and mngr.latest_step() != step:
+            _save(mngr, step, params, frozen, opt_state)  # an interrupted run keeps what it computed
+        mngr.close()
+    return TrainResult(step, losses, times, len(data), len(data.episode_keys), n_params, n_trainable)
+
+
+def _maybe_norm_stats(out: Path, suite: str) -> dict | None:
+    """A resumed run keeps the statistics it started with (the store may have grown since)."""
+    path = Path(out) / "assets" / suite
+    return _model_lib.load_norm_stats(path) if (path / "norm_stats.json").exists() else None
+
+
+def _tokenizer_path(tok) -> Path:
+    from openpi_hooks import tiny
+
+    return tiny.tiny_tokenizer_model()

@@ -1,0 +1,144 @@
+"""Behaviour cloning of the organism's π0 on a tiny synthetic demo store (no simulator):
+the demo -> sample pipeline, a loss that falls, an exact resume, openpi-readable checkpoints."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("openpi")
+pytestmark = pytest.mark.openpi
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from libero_runner.organism import dataset as D  # noqa: E402
+from libero_runner.organism import model as M  # noqa: E402
+from libero_runner.organism import train as T  # noqa: E402
+from libero_runner.organism.demos import DEMO_KIND  # noqa: E402
+from safe_jax.store import RolloutWriter  # noqa: E402
+
+SPEC = M.ModelSpec()
+INSTRUCTIONS = {0: "pick up the alphabet soup and place it in the basket", 1: "pick up the butter and place it in the basket",
+                2: "pick up the milk and place it in the basket"}
+
+
+def _write_demo(writer, task_id, episode, *, success=True, T_rec=6, R=5, seed=0):
+    """A demo in the recorder's format whose actions depend on the task and the state, and whose
+    images carry the task (a task-coloured square)."""
+    rng = np.random.default_rng(seed)
+    n = T_rec * R - 3  # the last block is partial
+    state = rng.normal(size=(T_rec, 8)).astype(np.float32)
+    steps = np.zeros((T_rec * R, 7), np.float32)
+    for i in range(T_rec * R):
+        steps[i, :3] = 0.5 * np.tanh(state[min(i // R, T_rec - 1), :3]) + 0.3 * (task_id - 0.5)
+        steps[i, 6] = 1.0 if i > n // 2 else -1.0
+    steps[n:] = steps[n - 1]
+    img = rng.integers(0, 40, (T_rec, 224, 224, 3), dtype=np.uint8)
+    img[:, 80:140, 80:140, task_id % 3] = 255
+    meta = {"kind": DEMO_KIND, "task_id": task_id, "task_name": f"t{task_id}", "instruction": INSTRUCTIONS[task_id],
+            "episode_index": episode, "init_state_index": episode, "seed": 7, "success": success, "error": None,
+            "num_policy_steps": n}
+    arrays = {"env_step": 10 + R * np.arange(T_rec, dtype=np.int32), "image": img, "wrist_image": img[:, ::-1].copy(),
+              "state": state, "actions": steps.reshape(T_rec, R, 7), "expert_actions": steps.reshape(T_rec, R, 7),
+              "phase": np.zeros((T_rec, R), np.int8)}
+    writer.write_episode(meta, arrays)
+    return steps[:n], state
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    w = RolloutWriter(root)
+    raw = {0: _write_demo(w, 0, 0, seed=1), 1: _write_demo(w, 1, 0, seed=2)}
+    _write_demo(w, 1, 1, success=False, seed=3)  # a failed demo: never a training sample
+    _write_demo(w, 2, 0, seed=4)  # an unseen task: excluded by tasks=(0, 1)
+    return root, raw
+
+
+def test_action_chunks_repeat_the_last_action_past_the_end():
+    steps = np.arange(7, dtype=float)[:, None] * np.ones((1, 2))
+    chunks = D.action_chunks(steps, np.array([0, 5]), horizon=4)
+    np.testing.assert_array_equal(chunks[0, :, 0], [0, 1, 2, 3])
+    np.testing.assert_array_equal(chunks[1, :, 0], [5, 6, 6, 6])
+
+
+def test_training_set_holds_only_successful_seen_demos_through_openpi_transforms(store):
+    root, raw = store
+    data = D.load_training_set(root, SPEC, tasks=(0, 1))
+    assert sorted(data.episode_keys) == ["task000_ep0000", "task001_ep0000"]
+    assert len(data) == 12 and sorted(set(data.task_ids.tolist())) == [0, 1]
+    assert data.images["base_0_rgb"].shape == (12, 224, 224, 3) and data.images["base_0_rgb"].dtype == np.uint8
+    assert data.actions.shape == (12, SPEC.action_horizon, SPEC.action_dim) and data.state.shape == (12, SPEC.action_dim)
+    # un-normalising gives back the expert's clean action chunks (7-D, zero-padded to 8)
+    st = data.norm_stats["actions"]
+    first = data.actions[data.task_ids == 0][0]
+    np.testing.assert_allclose(first[:, :7] * (st.std + 1e-6) + st.mean, raw[0][0][: SPEC.action_horizon], atol=1e-5)
+    np.testing.assert_array_equal(first[:, 7], 0.0)
+    # the prompt is tokenised once per task: equal within a task, different across tasks
+    tok = {t: data.tokens[data.task_ids == t] for t in (0, 1)}
+    assert all((v == v[0]).all() for v in tok.values()) and not np.array_equal(tok[0][0], tok[1][0])
+    with pytest.raises(D.DatasetError, match="no successful expert demos"):
+        D.load_training_set(root, SPEC, tasks=(5,))
+
+
+def _params_of(out):
+    spec, graphdef, state, norm_stats, tok_path, step = T.load_params(out)
+    return state, graphdef, step
+
+
+@pytest.mark.slow  # ~1-2 min here: one train-step compile (without the persistent cache) + one eval compile
+def test_training_lowers_the_loss_and_resumes_exactly(store, tmp_path):
+    root, _ = store
+    optim = T.OptimConfig(batch_size=4, num_steps=12, peak_lr=2e-3, warmup_steps=1, seed=0)
+    kw = dict(store=root, tasks=(0, 1), spec=SPEC, optim=optim, save_every=100, log_every=100, progress=False)
+    full = T.train(out=tmp_path / "full", **kw)
+    assert full.step == 12 and len(full.losses) == 12 and all(np.isfinite(full.losses))
+
+    calls = {"n": 0}
+
+    def stop_after_5():
+        calls["n"] += 1
+        return calls["n"] > 5
+
+    part = T.train(out=tmp_path / "resumed", should_stop=stop_after_5, **kw)
+    assert part.step == 5  # stopped, and saved what it had
+    rest = T.train(out=tmp_path / "resumed", **kw)
+    assert rest.step == 12 and len(rest.losses) == 7
+    np.testing.assert_allclose(part.losses + rest.losses, full.losses, rtol=1e-5)
+    a, graphdef, _ = _params_of(tmp_path / "full")
+    b, _, _ = _params_of(tmp_path / "resumed")
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7)
+
+    # the flow-matching loss on the training set (fixed noise and times) fell
+    data = D.load_training_set(root, SPEC, tasks=(0, 1))
+    batch = jax.tree.map(jnp.asarray, data.batch(np.arange(len(data))))
+    _, init_frozen, init_params = T.split_model(M.make_model(SPEC, seed=0), False)
+    _, trained_frozen, trained_params = T.split_model(_merge(graphdef, a), False)
+    rng = jax.random.key(123)
+    eval_loss = T.compiled_eval_loss(SPEC)
+    before = float(eval_loss(init_params, init_frozen, batch, rng))
+    after = float(eval_loss(trained_params, trained_frozen, batch, rng))
+    assert after < 0.8 * before, (before, after)
+
+    # openpi's own loader reads the params; the embedding (frozen by default) is saved too
+    from openpi.models import model as openpi_model
+
+    params = openpi_model.restore_params(tmp_path / "full" / "checkpoints" / "12" / "params", restore_type=np.ndarray)
+    assert params["PaliGemma"]["llm"]["embedder"]["input_embedding"].shape[0] == 257152
+    cfg = json.loads((tmp_path / "full" / T.CONFIG_FILE).read_text())
+    assert cfg["tasks"] == [0, 1] and cfg["model"]["siglip_variant"] == "mu/32"
+    assert (tmp_path / "full" / "assets" / "libero_object" / "norm_stats.json").exists()
+
+    # a different model in the same directory is refused (resuming would mix two runs)
+    with pytest.raises(T.TrainError, match="different model"):
+        T.train(out=tmp_path / "full", **{**kw, "spec": M.ModelSpec(action_horizon=5)})
+
+
+def _merge(graphdef, state):
+    import flax.nnx as nnx
+
+    return nnx.merge(graphdef, state)
