@@ -110,3 +110,15 @@ def test_expert_succeeds_on_a_real_libero_object_episode():
     assert demo.meta["success"], demo.meta
     assert demo.meta["num_policy_steps"] < 250
     assert demo.meta["final_phase"] in ("LOWER", "RELEASE", "RETREAT")
+
+
+@pytest.mark.libero
+def test_cli_rejects_a_task_range_outside_the_suite(tmp_path, capsys):
+    pytest.importorskip("libero")
+    from libero_runner.organism.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["demos", "--out", str(tmp_path / "d"), "--tasks", "3-12"])
+    assert e.value.code == 1
+    assert "outside 0-9" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()  # nothing was created for a bad request

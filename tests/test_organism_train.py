@@ -89,12 +89,25 @@ def _params_of(out):
     return state, graphdef, step
 
 
+OPTIM = T.OptimConfig(batch_size=4, num_steps=12, peak_lr=2e-3, warmup_steps=1, seed=0)
+
+
+def _train_kwargs(root):
+    return dict(store=root, tasks=(0, 1), spec=SPEC, optim=OPTIM, save_every=100, log_every=100, progress=False)
+
+
+@pytest.fixture(scope="module")
+def trained(store, tmp_path_factory):
+    """12 uninterrupted steps (the compile of the train step dominates: ~1 min here)."""
+    out = tmp_path_factory.mktemp("organism") / "full"
+    return out, T.train(out=out, **_train_kwargs(store[0]))
+
+
 @pytest.mark.slow  # ~1-2 min here: one train-step compile (without the persistent cache) + one eval compile
-def test_training_lowers_the_loss_and_resumes_exactly(store, tmp_path):
+def test_training_lowers_the_loss_and_resumes_exactly(store, trained, tmp_path):
     root, _ = store
-    optim = T.OptimConfig(batch_size=4, num_steps=12, peak_lr=2e-3, warmup_steps=1, seed=0)
-    kw = dict(store=root, tasks=(0, 1), spec=SPEC, optim=optim, save_every=100, log_every=100, progress=False)
-    full = T.train(out=tmp_path / "full", **kw)
+    kw = _train_kwargs(root)
+    full_dir, full = trained
     assert full.step == 12 and len(full.losses) == 12 and all(np.isfinite(full.losses))
 
     calls = {"n": 0}
@@ -108,7 +121,7 @@ def test_training_lowers_the_loss_and_resumes_exactly(store, tmp_path):
     rest = T.train(out=tmp_path / "resumed", **kw)
     assert rest.step == 12 and len(rest.losses) == 7
     np.testing.assert_allclose(part.losses + rest.losses, full.losses, rtol=1e-5)
-    a, graphdef, _ = _params_of(tmp_path / "full")
+    a, graphdef, _ = _params_of(full_dir)
     b, _, _ = _params_of(tmp_path / "resumed")
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7)
@@ -127,18 +140,44 @@ def test_training_lowers_the_loss_and_resumes_exactly(store, tmp_path):
     # openpi's own loader reads the params; the embedding (frozen by default) is saved too
     from openpi.models import model as openpi_model
 
-    params = openpi_model.restore_params(tmp_path / "full" / "checkpoints" / "12" / "params", restore_type=np.ndarray)
+    params = openpi_model.restore_params(full_dir / "checkpoints" / "12" / "params", restore_type=np.ndarray)
     assert params["PaliGemma"]["llm"]["embedder"]["input_embedding"].shape[0] == 257152
-    cfg = json.loads((tmp_path / "full" / T.CONFIG_FILE).read_text())
+    cfg = json.loads((full_dir / T.CONFIG_FILE).read_text())
     assert cfg["tasks"] == [0, 1] and cfg["model"]["siglip_variant"] == "mu/32"
-    assert (tmp_path / "full" / "assets" / "libero_object" / "norm_stats.json").exists()
+    assert (full_dir / "assets" / "libero_object" / "norm_stats.json").exists()
 
     # a different model in the same directory is refused (resuming would mix two runs)
     with pytest.raises(T.TrainError, match="different model"):
-        T.train(out=tmp_path / "full", **{**kw, "spec": M.ModelSpec(action_horizon=5)})
+        T.train(out=full_dir, **{**kw, "spec": M.ModelSpec(action_horizon=5)})
 
 
 def _merge(graphdef, state):
     import flax.nnx as nnx
 
     return nnx.merge(graphdef, state)
+
+
+@pytest.mark.slow
+@pytest.mark.libero
+def test_trained_organism_runs_in_libero_and_its_rollouts_load(trained, tmp_path):
+    """The checkpoint as an openpi policy (LIBERO request -> 7-D action chunk) and through the
+    feature-emitting policy + the runner: a short real episode lands in a store safe_jax reads."""
+    pytest.importorskip("libero")
+    from libero_runner.organism.cli import main
+    from libero_runner.organism.policy import load_policy
+    from openpi_hooks import tiny
+    from safe_jax.store import available_features, load_rollouts, read_manifest
+
+    out_dir, _ = trained
+    reply = load_policy(out_dir).infer(tiny.libero_example(prompt=INSTRUCTIONS[0]))
+    assert reply["actions"].shape == (SPEC.action_horizon, 7) and np.all(np.isfinite(reply["actions"]))
+
+    with pytest.raises(SystemExit) as e:
+        main(["rollouts", "--policy", str(out_dir), "--out", str(tmp_path / "roll"), "--tasks", "0",
+              "--episodes-per-task", "1", "--max-steps", "10", "--quiet"])
+    assert e.value.code == 0
+    (rec,) = read_manifest(tmp_path / "roll")
+    assert rec["error"] is None and rec["num_env_steps"] == 20 and rec["policy"].endswith(str(out_dir.resolve()))
+    (feature,) = available_features(tmp_path / "roll")
+    batch = load_rollouts(tmp_path / "roll", feature)
+    assert batch.features.shape == (1, 2, 64) and np.isfinite(batch.features).all()

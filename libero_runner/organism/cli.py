@@ -1,8 +1,9 @@
-"""``safe-jax organism expert|demos|train``: the model organism's stages (tyro CLI).
+"""``safe-jax organism expert|demos|train|rollouts``: the model organism's stages (tyro CLI).
 
     safe-jax organism expert --tasks 0-9 --episodes 0-4                  # expert success, no cameras
     safe-jax organism demos --out runs/organism/demos --tasks 0-6 --episodes 0-19 --noise-std 0.1
     safe-jax organism train --demos runs/organism/demos --out runs/organism/pi0 --tasks 0-6
+    safe-jax organism rollouts --policy runs/organism/pi0 --out runs/organism/rollouts --episodes-per-task 20
     python -m libero_runner.organism.cli ...                              # the same without safe-jax
 
 Every stage resumes: ``demos`` skips the episodes already in its store, ``train`` continues
@@ -83,6 +84,29 @@ class Train:
     seed: int = 0
     save_every: int = 250
     log_every: int = 25
+    log: Path | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Rollouts:
+    """Run the trained π0 (in-process, through openpi_hooks' feature-emitting policy) under
+    openpi's LIBERO protocol and collect labelled rollouts with features into a rollout store."""
+
+    policy: Path
+    """organism checkpoint directory (from `organism train`)"""
+    out: Path
+    suite: str = "libero_object"
+    tasks: str | None = None
+    """task ids (default all: seen and unseen)"""
+    episodes_per_task: int = 50
+    episodes: str | None = None
+    max_steps: int | None = None
+    features: tuple[str, ...] | None = None
+    """aggregated features to record (default: the model's)"""
+    policy_seed: int = 0
+    seed: int = 7
+    video: bool = False
+    quiet: bool = False
     log: Path | None = None
 
 
@@ -236,11 +260,44 @@ def run_train(args: Train) -> int:
     return 130 if stop() else 0
 
 
+def run_rollouts(args: Rollouts) -> int:
+    from libero_runner.collect import CollectArgs, CollectError, collect
+    from libero_runner.organism import policy as _policy
+    from libero_runner.organism import train as _train
+    from libero_runner.policies import PolicySpec
+
+    _setup_logging(args.log)
+    try:
+        policy = _policy.load_feature_policy(args.policy, features=args.features, seed=args.policy_seed)
+    except _train.TrainError as e:
+        print(f"organism: error: {e}", file=sys.stderr)
+        return 1
+    cargs = CollectArgs(
+        out=args.out, suite=args.suite, tasks=args.tasks, episodes_per_task=args.episodes_per_task,
+        episodes=args.episodes, max_steps=args.max_steps, seed=args.seed, video=args.video, quiet=args.quiet or not _show_bar(),
+        policy=PolicySpec(config="organism", dir=str(Path(args.policy).resolve())),
+    )
+    t0 = time.perf_counter()
+    try:
+        s = collect(cargs, policy=policy)
+    except CollectError as e:
+        print(f"organism: error: {e}", file=sys.stderr)
+        return 1
+    log.info("rollouts: %d written (%d successes, %d errors), %d already there, %.0f s",
+             s.written, s.successes, s.errors, s.skipped, time.perf_counter() - t0)
+    return 130 if s.interrupted else (1 if s.missing else 0)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     args = tyro.extras.subcommand_cli_from_dict(
-        {"expert": Expert, "demos": Demos, "train": Train}, args=argv, prog="safe-jax organism"
+        {"expert": Expert, "demos": Demos, "train": Train, "rollouts": Rollouts}, args=argv, prog="safe-jax organism"
     )
-    code = run_train(args) if isinstance(args, Train) else run_demos(args)
+    if isinstance(args, Train):
+        code = run_train(args)
+    elif isinstance(args, Rollouts):
+        code = run_rollouts(args)
+    else:
+        code = run_demos(args)
     raise SystemExit(code)
 
 

@@ -77,17 +77,17 @@ def param_count_state(state) -> int:
     return int(sum(np.prod(x.shape) for x in jax.tree.leaves(state)))
 
 
-def tokenizer(spec: ModelSpec) -> tiny.TinyPaligemmaTokenizer:
+def tokenizer(spec: ModelSpec, model_path: Path | None = None) -> tiny.TinyPaligemmaTokenizer:
     """openpi's PaliGemma prompt tokenizer over a small local sentencepiece model (the real one
-    downloads its model, which this machine cannot)."""
-    return tiny.TinyPaligemmaTokenizer(spec.max_token_len)
+    downloads its model, which this machine cannot); a trained organism keeps its own copy."""
+    return tiny.TinyPaligemmaTokenizer(spec.max_token_len, model_path=model_path)
 
 
-def input_transforms(spec: ModelSpec, norm_stats: dict) -> list:
+def input_transforms(spec: ModelSpec, norm_stats: dict, tokenizer_path: Path | None = None) -> list:
     return [
         _libero_policy.LiberoInputs(model_type=_model.ModelType.PI0),
         _transforms.Normalize(norm_stats),
-        _transforms.TokenizePrompt(tokenizer(spec)),
+        _transforms.TokenizePrompt(tokenizer(spec, tokenizer_path)),
         _transforms.PadStatesAndActions(spec.action_dim),
     ]
 
