@@ -16,7 +16,9 @@
 #   PYTHON=python3  WHEELS=.whl  SITE=/tmp/site  OUT=runs/gpu
 #   PY_VERSION=3.12  PLATFORMS="manylinux_2_28_x86_64 ... manylinux2014_x86_64"   (--download-wheels)
 #   JAX_SPEC='jax[cuda12]==0.5.3'  TORCH_SPEC='torch==2.13.0'                    (--download-wheels)
-#   LATENCY_ARGS / TRAINING_ARGS: extra flags;  LATENCY_TIMEOUT=300  TRAINING_TIMEOUT=150 (seconds)
+#   LATENCY_ARGS / TRAINING_ARGS: extra flags (e.g. LATENCY_ARGS="--detectors mlp lstm")
+#   GPU_SH_BUDGET=470: seconds for the whole script; training keeps TRAINING_RESERVE=120 of them,
+#   latency gets the rest after the install (each under `timeout`)
 #   GPU_SH_ALLOW_CPU=1: run the full-size settings even when jax sees no GPU (takes about an hour)
 set -euo pipefail
 
@@ -113,7 +115,8 @@ if [ "$SMOKE" = 1 ]; then
   NAME=latency_smoke
 else
   # π0: 10 flow steps; π0-FAST: 256 decoding steps (the paper's settings); K=10 for figure 2
-  LAT=(--size full --warmup 2 --reps 10 --detectors mlp lstm --num-samples 10 --no-fused-k)
+  # (one detector: every extra one costs two full-model compiles; the MLP is the paper's 0.73 ms figure)
+  LAT=(--size full --warmup 2 --reps 10 --detectors mlp --num-samples 10 --no-fused-k)
   TRAIN=()  # LIBERO scale: 210 rollouts × 104 steps × 2048-d, 16-config grid
   NAME=latency_full
 fi
@@ -122,10 +125,16 @@ LAT+=(${LATENCY_ARGS:-})
 # shellcheck disable=SC2206
 TRAIN+=(${TRAINING_ARGS:-})
 
+BUDGET="${GPU_SH_BUDGET:-470}"
+RESERVE="${TRAINING_RESERVE:-120}"
 status=0
-echo "== figure 1/2: latency (${LAT[*]})"
-timeout "${LATENCY_TIMEOUT:-300}" "$PYTHON" -m benchmarks.latency --out "$OUT_DIR" --name "$NAME" "${LAT[@]}" || status=$?
-echo "== figure 3: training (${TRAIN[*]:-defaults})"
-timeout "${TRAINING_TIMEOUT:-150}" "$PYTHON" -m benchmarks.training --out "$OUT_DIR" "${TRAIN[@]}" || status=$?
+lat_s=$((BUDGET - RESERVE - (SECONDS - START)))
+if [ "$lat_s" -lt 30 ]; then lat_s=30; fi
+echo "== figure 1/2: latency, ${lat_s} s at most (${LAT[*]})"
+timeout "$lat_s" "$PYTHON" -m benchmarks.latency --out "$OUT_DIR" --name "$NAME" "${LAT[@]}" || status=$?
+train_s=$((BUDGET - (SECONDS - START)))
+if [ "$train_s" -lt 30 ]; then train_s=30; fi
+echo "== figure 3: training, ${train_s} s at most (${TRAIN[*]:-defaults})"
+timeout "$train_s" "$PYTHON" -m benchmarks.training --out "$OUT_DIR" "${TRAIN[@]}" || status=$?
 echo "== done in $((SECONDS - START)) s (exit $status); results in $OUT_DIR"
 exit $status
