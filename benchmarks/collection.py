@@ -12,12 +12,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import platform
 import statistics
 import time
 from pathlib import Path
 
 import tyro
+
+from benchmarks import common
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,23 +35,9 @@ class Args:
 
 
 def machine() -> dict:
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    info = {
-        "cpu_model": cpu,
-        "cores": os.cpu_count(),
-        "affinity_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "load_avg_1m_at_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-        "mujoco_gl": os.environ.get("MUJOCO_GL"),
-    }
+    info = common.machine()
+    info["affinity_cores"] = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    info["mujoco_gl"] = os.environ.get("MUJOCO_GL")
     try:
         import mujoco
 
@@ -121,7 +108,7 @@ def markdown(r: dict) -> str:
     lines = [
         "# Collection throughput (real LIBERO simulator, CPU rendering)",
         "",
-        f"Machine: {m['cpu_model']}, {m['cores']} cores (affinity {m['affinity_cores']}), load {m['load_avg_1m_at_start']:.2f} "
+        f"Machine: {m['cpu_model']}, {m['cores']} cores (affinity {m['affinity_cores']}), load {m['load_avg_1m']:.2f} "
         f"at start; Python {m['python']}, MuJoCo {m.get('mujoco')}, MUJOCO_GL={m['mujoco_gl']}.",
         f"Task: {r['task']['suite']} task {r['task']['task_id']} ({r['task']['instruction']}), "
         f"max_steps {r['args']['max_steps']}, two 256x256 cameras.",

@@ -5,37 +5,12 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-
-def machine() -> dict:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    info = {
-        "cpu_model": cpu,
-        "cores": os.cpu_count(),
-        "load_avg_1m_at_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-    }
-    try:
-        import jax
-
-        info["jax"] = jax.__version__
-        info["jax_devices"] = [f"{d.platform}:{getattr(d, 'device_kind', '')}" for d in jax.devices()]
-    except Exception as e:  # pragma: no cover
-        info["jax_devices"] = f"unavailable: {e}"
-    return info
+from safe_jax.report import machine  # noqa: F401  (re-exported for the benchmark scripts)
 
 
 def interleaved(fns: dict[str, Callable[[], object]], *, warmup: int = 2, reps: int = 7) -> dict[str, dict]:
@@ -63,5 +38,5 @@ def write(out_dir: str | os.PathLike, name: str, figures: dict, markdown: str) -
     m = out / f"{name}.md"
     mach = figures["machine"]
     m.write_text(f"# {name}\n\nMachine: {mach['cpu_model']}, {mach['cores']} cores, jax devices {mach.get('jax_devices')}"
-                 f" (load {mach.get('load_avg_1m_at_start')})\n\n{markdown}\n")
+                 f" (load {mach.get('load_avg_1m')})\n\n{markdown}\n")
     return j, m

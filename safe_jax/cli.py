@@ -203,7 +203,7 @@ def _baseline_extras(store: Path) -> tuple[str, ...]:
 
 
 def _evaluate_checkpoint(a: Evaluate) -> dict:
-    from safe_jax import checkpoint, conformal, evaluate, metrics, plots, splits
+    from safe_jax import checkpoint, evaluate, metrics, plots, splits
 
     det = checkpoint.load_detector(a.detector)
     batch = _load(a.store, det.feature_name)

@@ -47,7 +47,8 @@ def markdown_table(results: dict, *, alpha: float, data_note: str) -> str:
 
 
 def machine() -> dict:
-    import jax
+    """CPU model, cores, load, Python / jax versions and devices: stated with every figure."""
+    import os
 
     cpu = platform.processor() or platform.machine()
     try:
@@ -57,10 +58,21 @@ def machine() -> dict:
                 break
     except OSError:
         pass
-    import os
+    info = {
+        "cpu_model": cpu,
+        "cores": os.cpu_count(),
+        "load_avg_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
+    try:
+        import jax
 
-    return {"cpu": cpu, "cores": os.cpu_count(), "jax_devices": [str(d) for d in jax.devices()],
-            "jax": jax.__version__, "python": platform.python_version()}
+        info["jax"] = jax.__version__
+        info["jax_devices"] = [f"{d.platform}:{getattr(d, 'device_kind', '')}" for d in jax.devices()]
+    except Exception as e:  # pragma: no cover - a broken jax install still gets a report
+        info["jax_devices"] = f"unavailable: {e}"
+    return info
 
 
 def write_report(out_dir, results: dict, batch: RolloutBatch, *, alpha: float, store: str = "", extra_rows: dict | None = None) -> dict:
