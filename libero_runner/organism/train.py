@@ -67,7 +67,7 @@ def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adamw(schedule, b2=0.95, weight_decay=cfg.weight_decay))
 
 
-def to_observation(batch: dict) -> "_model.Observation":  # noqa: F821
+def to_observation(batch: dict):
     """A training batch (uint8 images) -> openpi ``Observation`` (images in [-1, 1]); the third
     camera slot is a blank with mask False, as ``LiberoInputs`` makes it for π0."""
     from openpi.models import model as _model
@@ -277,9 +277,10 @@ def train(
     log.info("training set: %d samples from %d demos (%.1f s)", len(data), len(data.episode_keys), time.perf_counter() - t0)
     out.mkdir(parents=True, exist_ok=True)
     _model_lib.save_norm_stats(out / "assets" / suite, data.norm_stats)
-    tok = _model_lib.tokenizer(spec)
-    if not (out / "assets" / TOKENIZER_FILE).exists():
-        shutil.copyfile(_tokenizer_path(tok), out / "assets" / TOKENIZER_FILE)
+    if not (out / "assets" / TOKENIZER_FILE).exists():  # the samples above were tokenised with it
+        from openpi_hooks import tiny
+
+        shutil.copyfile(tiny.tiny_tokenizer_model(), out / "assets" / TOKENIZER_FILE)
     (out / CONFIG_FILE).write_text(json.dumps(record, indent=1, sort_keys=True))
 
     model = _model_lib.make_model(spec, seed=optim.seed)
@@ -338,8 +339,3 @@ def _maybe_norm_stats(out: Path, suite: str) -> dict | None:
     path = Path(out) / "assets" / suite
     return _model_lib.load_norm_stats(path) if (path / "norm_stats.json").exists() else None
 
-
-def _tokenizer_path(tok) -> Path:
-    from openpi_hooks import tiny
-
-    return tiny.tiny_tokenizer_model()
