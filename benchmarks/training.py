@@ -75,7 +75,7 @@ def main(args: Args) -> dict:
     figs = {"setting": dataclasses.asdict(args) | {"out": str(args.out)}, "matmul_peak_gflops": peak, "models": {}}
     lines = [f"fp32 matmul peak ({args.peak_n}²): **{peak:.1f} GFLOP/s**", "",
              f"Data: {args.rollouts} rollouts × {args.steps} steps × {args.dim}-d, full batch; {args.epochs} epochs timed.", "",
-             "| model | 1 run: s/epoch | 1000-epoch run (extrapolated) | GFLOP/s | % of peak | grid ×16 vmapped | 16 sequential | speed-up |",
+             f"| model | 1 run: s/epoch | 1000-epoch run (extrapolated) | GFLOP/s | % of peak | grid ×{args.grid} vmapped | {args.grid} sequential | speed-up |",
              "|---|---|---|---|---|---|---|---|"]
     for kind in args.models:
         cfg = DetectorConfig(kind=kind, input_dim=args.dim)
