@@ -82,6 +82,7 @@ def _atomic_write_bytes(path: Path, write_fn) -> None:
             write_fn(f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a store is data other users read
         os.replace(tmp, path)
     except BaseException:
         try:
