@@ -367,7 +367,10 @@ def test_ctrl_c_keeps_finished_episodes_and_resumes(tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     # slower steps than FAKE_CLI: the interrupt must land mid-collection even on a loaded machine
     slow = [a if a != "0.01" else "0.1" for a in FAKE_CLI]
+    # A shell's background job inherits SIGINT as *ignored* (and then Python installs no
+    # KeyboardInterrupt handler); a user's terminal delivers it: restore the default in the child.
     proc = subprocess.Popen([sys.executable, "-m", "libero_runner.cli", *slow, "--out", str(out)], cwd=REPO,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_for_episodes(out, 2, proc)
     proc.send_signal(signal.SIGINT)
