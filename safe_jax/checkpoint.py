@@ -18,6 +18,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from safe_jax import detectors as det_lib
+from safe_jax.store import json_default
 
 CHECKPOINT_FORMAT = "safe-jax-detector/1"
 
@@ -93,21 +94,13 @@ def save_detector(
     )
     items = {
         "params": ocp.args.StandardSave(_strip_none(_pure(params))),
-        "meta": ocp.args.JsonSave(json.loads(json.dumps(m, default=_np_default))),
+        "meta": ocp.args.JsonSave(json.loads(json.dumps(m, default=json_default))),
     }
     if bands is not None:
         items["bands"] = ocp.args.StandardSave({"alphas": np.asarray(alphas, np.float32), "upper": np.asarray(bands, np.float32)})
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
         ckptr.save(path, ocp.args.Composite(**items), force=overwrite)
     return path
-
-
-def _np_default(o):
-    if isinstance(o, (np.generic,)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o))
 
 
 def load_detector(path: str | os.PathLike, *, expect_dim: int | None = None, expect_feature: str | None = None) -> LoadedDetector:

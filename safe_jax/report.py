@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from safe_jax import metrics, plots
-from safe_jax.store import RolloutBatch
+from safe_jax.store import RolloutBatch, json_default
 from safe_jax.synthetic import is_synthetic
 
 SYNTHETIC_BANNER = "SYNTHETIC DATA: planted-signal rollouts generated in code, not robot rollouts"
@@ -141,8 +141,7 @@ def write_report(out_dir, results: dict, batch: RolloutBatch, *, alpha: float, s
 
 
 def _default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
+    try:
+        return json_default(o)
+    except TypeError:
+        return str(o)  # e.g. paths in a protocol config: a report must not fail on them

@@ -122,7 +122,7 @@ class RolloutWriter:
         if not _KEY_RE.match(key):
             raise StoreError(f"episode key {key!r} may contain only letters, digits, '_', '-', '.'")
         meta["features"] = sorted(k[len(FEATURE_PREFIX):] for k in arrays if k.startswith(FEATURE_PREFIX))
-        meta_json = json.dumps(meta, sort_keys=True, default=_json_default)
+        meta_json = json.dumps(meta, sort_keys=True, default=json_default)
         payload = {k: np.asarray(v) for k, v in arrays.items()}
         payload["__meta__"] = np.array(meta_json)
         path = self.root / EPISODE_DIR / f"{key}.npz"
@@ -137,7 +137,9 @@ class RolloutWriter:
         return key
 
 
-def _json_default(o):
+def json_default(o):
+    """``json.dumps(default=...)`` for numpy scalars/arrays and dataclasses (shared by the
+    store, checkpoints and reports)."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
