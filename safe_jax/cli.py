@@ -275,10 +275,8 @@ def main(argv: list[str] | None = None):
         except ImportError as e:
             raise SystemExit(f"`safe-jax {argv[0]}` needs {needs} ({e})") from e
         return getattr(mod, fn_name)(argv[1:])
-    desc = {k: v[0].__doc__ for k, v in COMMANDS.items()}
     args = tyro.extras.subcommand_cli_from_dict({k: v[0] for k, v in COMMANDS.items()}, args=argv,
                                                 description=__doc__)
-    del desc
     for _, (cls, fn) in COMMANDS.items():
         if isinstance(args, cls):
             return fn(args)

@@ -110,6 +110,4 @@ def first_flag(scores: jax.Array, mask: jax.Array, band: jax.Array) -> jax.Array
     """Index of the first valid step with s_t ≥ band(t), or -1 if never (rows of [N, T])."""
     b = extend_band(band, scores.shape[-1])
     hit = (scores >= b) & mask
-    T = scores.shape[-1]
-    first = jnp.argmax(hit, axis=-1)
-    return jnp.where(hit.any(-1), first, -1).astype(jnp.int32) if T else jnp.full(scores.shape[:-1], -1)
+    return jnp.where(hit.any(-1), jnp.argmax(hit, axis=-1), -1).astype(jnp.int32)
