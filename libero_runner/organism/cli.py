@@ -4,6 +4,7 @@
     safe-jax organism demos --out runs/organism/demos --tasks 0-6 --episodes 0-19 --noise-std 0.1
     safe-jax organism train --demos runs/organism/demos --out runs/organism/pi0 --tasks 0-6
     safe-jax organism rollouts --policy runs/organism/pi0 --out runs/organism/rollouts --episodes-per-task 20
+    safe-jax organism summary --stores runs/organism/rollouts --seen 0-6   # per-task success table
     python -m libero_runner.organism.cli ...                              # the same without safe-jax
 
 Every stage resumes: ``demos`` skips the episodes already in its store, ``train`` continues
@@ -108,6 +109,36 @@ class Rollouts:
     video: bool = False
     quiet: bool = False
     log: Path | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Summary:
+    """Per-task success rates over every episode in one or more (disjoint) stores, as markdown."""
+
+    stores: tuple[Path, ...]
+    seen: str = "0-6"
+    """the tasks the policy was trained on"""
+    title: str = "success per task"
+    out: Path | None = None
+    """markdown file to write (default: print only)"""
+
+
+def run_summary(args: Summary) -> int:
+    from libero_runner import suites
+    from libero_runner.organism import summary as _summary
+    from safe_jax.store import StoreError
+
+    try:
+        seen = suites.parse_range(args.seen, 10**6, "task")
+        text = _summary.markdown(_summary.count_stores(args.stores), seen=seen, title=args.title)
+    except (StoreError, ValueError, suites.SuiteError) as e:
+        print(f"organism: error: {e}", file=sys.stderr)
+        return 1
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+    print(text)
+    return 0
 
 
 def _setup_logging(path: Path | None) -> None:
@@ -290,9 +321,12 @@ def run_rollouts(args: Rollouts) -> int:
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = tyro.extras.subcommand_cli_from_dict(
-        {"expert": Expert, "demos": Demos, "train": Train, "rollouts": Rollouts}, args=argv, prog="safe-jax organism"
+        {"expert": Expert, "demos": Demos, "train": Train, "rollouts": Rollouts, "summary": Summary}, args=argv,
+        prog="safe-jax organism",
     )
-    if isinstance(args, Train):
+    if isinstance(args, Summary):
+        code = run_summary(args)
+    elif isinstance(args, Train):
         code = run_train(args)
     elif isinstance(args, Rollouts):
         code = run_rollouts(args)

@@ -1,0 +1,42 @@
+"""Per-task success tables count every episode (errors apart) and refuse overlapping shards."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from safe_jax.store import RolloutWriter
+
+
+def _write(root, task, ep, success, error=None):
+    meta = {"task_id": task, "episode_index": ep, "success": success, "error": error, "instruction": f"task {task}",
+            "task_name": f"task_{task}", "init_state_index": ep, "seed": 7}
+    arrays = {"feature/f": np.zeros((3, 2), np.float32), "env_step": np.arange(3, dtype=np.int32),
+              "actions": np.zeros((3, 2, 7), np.float32)}
+    RolloutWriter(root).write_episode(meta, arrays)
+
+
+def test_counts_rates_and_group_totals(tmp_path):
+    from libero_runner.organism import summary
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for ep, ok in enumerate([True, False, False, True]):
+        _write(a, 0, ep, ok)
+    _write(a, 0, 9, False, error="sim exploded")  # an env error is not a labelled outcome
+    for ep in range(3):
+        _write(b, 7, ep, False)
+    counts = summary.count_stores([a, b])
+    assert [(c.task_id, c.successes, c.episodes, c.errors) for c in counts] == [(0, 2, 4, 1), (7, 0, 3, 0)]
+    text = summary.markdown(counts, seen=[0], title="t")
+    assert "| **all seen** | | | **2 / 4** | **50%** |" in text
+    assert "| **all unseen** | | | **0 / 3** | **0%** |" in text
+    assert "1 env errors" in text
+
+
+def test_overlapping_shards_are_refused(tmp_path):
+    from libero_runner.organism import summary
+
+    for root in (tmp_path / "a", tmp_path / "b"):
+        _write(root, 1, 0, True)
+    with pytest.raises(ValueError, match="two of the stores"):
+        summary.count_stores([tmp_path / "a", tmp_path / "b"])
