@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import logging
 import os
 import platform
 import queue as queue_lib
@@ -29,6 +30,9 @@ from libero_runner import suites
 from libero_runner.policies import PolicySpec, PolicyUnreachable, make_policy
 from libero_runner.rollout import EpisodeResult, Protocol, run_episode
 from safe_jax.store import RolloutWriter, StoreError, episode_key, read_manifest
+
+# One line per finished episode, for background runs that log to a file instead of a bar.
+log = logging.getLogger(__name__)
 
 COLLECTOR_VERSION = 1
 
@@ -323,6 +327,9 @@ class _Progress:
         rate = f"{100.0 * c[1] / ok:.0f}%" if ok else "-"
         bar.set_postfix_str(f"success {c[1]}/{ok} ({rate}) errors {c[2]}", refresh=False)
         bar.update(1)
+        log.info("worker %d: %s success=%s steps=%s %.1fs%s | %d/%d done, success %d/%d (%s)", worker, meta.get("key"),
+                 meta.get("success"), meta.get("num_env_steps"), meta.get("duration_s") or 0.0,
+                 f" error={meta['error']}" if meta.get("error") else "", c[0], bar.total, c[1], ok, rate)
 
     def close(self) -> None:
         for b in self.bars:

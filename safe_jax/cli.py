@@ -241,7 +241,7 @@ def cmd_demo(a: Demo) -> dict:
         store, name = a.data, str(a.data)
     else:
         store = embedded_default()
-        name = str(store) if store else ""
+        name = _describe_embedded(store) if store else ""
         if store is None:
             store = a.out / "synthetic_store"
             synthetic.write_store(store)
@@ -256,6 +256,13 @@ def embedded_default() -> Path | None:
     """A rollout store shipped inside the package (real LIBERO rollouts), if there is one."""
     p = Path(__file__).parent / "data" / "default_store"
     return p if (p / "episodes").is_dir() else None
+
+
+def _describe_embedded(store: Path) -> str:
+    """The first line of the store's ABOUT.md (what the data is), for every report made from it."""
+    about = store / "ABOUT.md"
+    first = about.read_text().strip().splitlines()[0].lstrip("# ").strip() if about.is_file() else ""
+    return f"embedded default: {first}" if first else f"embedded default ({store})"
 
 
 COMMANDS = {
