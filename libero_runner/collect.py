@@ -327,7 +327,8 @@ class _Progress:
         rate = f"{100.0 * c[1] / ok:.0f}%" if ok else "-"
         bar.set_postfix_str(f"success {c[1]}/{ok} ({rate}) errors {c[2]}", refresh=False)
         bar.update(1)
-        log.info("worker %d: %s success=%s steps=%s %.1fs%s | %d/%d done, success %d/%d (%s)", worker, meta.get("key"),
+        log.info("worker %d: task %s episode %s success=%s steps=%s %.1fs%s | %d/%d done, success %d/%d (%s)", worker,
+                 meta.get("task_id"), meta.get("episode_index"),
                  meta.get("success"), meta.get("num_env_steps"), meta.get("duration_s") or 0.0,
                  f" error={meta['error']}" if meta.get("error") else "", c[0], bar.total, c[1], ok, rate)
 

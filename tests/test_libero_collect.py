@@ -164,6 +164,16 @@ def test_resume_skips_finished_episodes(tmp_path):
     assert (s.skipped, s.written) == (12, 0)
 
 
+def test_each_finished_episode_is_logged_with_the_running_success_rate(tmp_path, caplog):
+    # background runs (`--log file`) have no progress bar: the log is their progress
+    with caplog.at_level("INFO", logger="libero_runner.collect"):
+        collect(fake_args(tmp_path, tasks="1", episodes="0-1", max_steps=10))
+    lines = [r.getMessage() for r in caplog.records if r.name == "libero_runner.collect"]
+    assert len(lines) == 2
+    assert "task 1 episode 0" in lines[0] and "1/2 done" in lines[0]
+    assert "task 1 episode 1" in lines[1] and "2/2 done" in lines[1]
+
+
 def test_env_exception_is_recorded_as_an_error_not_a_failure(tmp_path):
     def factory(task):
         return FakeEnv(task, fail_at_step=11 if task.task_id == 1 else None)
