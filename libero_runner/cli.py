@@ -30,6 +30,8 @@ class MergeArgs:
 
     sources: Annotated[tuple[Path, ...], tyro.conf.Positional]
     out: Path
+    features: tuple[str, ...] | None = None
+    """keep only these features (default all), e.g. to ship a small store"""
 
 
 def run_collect(args: CollectArgs) -> int:
@@ -58,7 +60,7 @@ def run_collect(args: CollectArgs) -> int:
 
 def run_merge(args: MergeArgs) -> int:
     try:
-        n = merge_stores(list(args.sources), args.out)
+        n = merge_stores(list(args.sources), args.out, features=args.features)
     except (StoreError, OSError) as e:
         print(f"merge: error: {e}", file=sys.stderr)
         return 1

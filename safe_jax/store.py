@@ -342,9 +342,14 @@ def load_rollouts(
     )
 
 
-def merge_stores(sources: Sequence[str | os.PathLike], dest: str | os.PathLike) -> int:
+def merge_stores(
+    sources: Sequence[str | os.PathLike], dest: str | os.PathLike, *, features: Sequence[str] | None = None
+) -> int:
     """Copy the episodes of several stores into ``dest``. A key present in two sources (or
-    already in ``dest``) is an error: shards must be disjoint. Returns the episodes copied."""
+    already in ``dest``) is an error: shards must be disjoint. ``features`` keeps only those
+    features (every other per-step array is kept), e.g. to ship a small store. Returns the
+    episodes copied."""
+    keep = None if features is None else {FEATURE_PREFIX + f for f in features}
     dest_w = RolloutWriter(dest)
     seen = {k: Path(dest) for k in dest_w.done_keys()}
     plan = []
@@ -357,5 +362,9 @@ def merge_stores(sources: Sequence[str | os.PathLike], dest: str | os.PathLike) 
             plan.append((Path(src), k))
     for src, k in plan:
         meta, arrays = read_episode(src / EPISODE_DIR / f"{k}.npz")
+        if keep is not None:
+            if missing := sorted(keep - set(arrays)):
+                raise StoreError(f"episode {k} of {src} has no {missing}; it has {sorted(arrays)}")
+            arrays = {n: a for n, a in arrays.items() if not n.startswith(FEATURE_PREFIX) or n in keep}
         dest_w.write_episode(meta, arrays)
     return len(plan)

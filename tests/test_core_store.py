@@ -166,6 +166,20 @@ def test_merge_joins_disjoint_shards_and_refuses_duplicates(tmp_path):
         S.merge_stores([tmp_path / "a", tmp_path / "b"], tmp_path / "m2")
 
 
+def test_merge_can_keep_only_chosen_features(tmp_path):
+    meta, arrays = _episode(0, 0)
+    arrays = {**arrays, "feature/extra": np.ones((arrays["env_step"].shape[0], 3), np.float32)}
+    S.RolloutWriter(tmp_path / "a").write_episode(meta, arrays)
+    kept = sorted(k[len("feature/"):] for k in arrays if k.startswith("feature/") and k != "feature/extra")
+    S.merge_stores([tmp_path / "a"], tmp_path / "m", features=kept)
+    (rec,) = S.read_manifest(tmp_path / "m")
+    assert rec["features"] == kept
+    _, got = S.read_episode(tmp_path / "m" / "episodes" / f"{rec['key']}.npz")
+    assert "feature/extra" not in got and "actions" in got and "env_step" in got
+    with pytest.raises(S.StoreError, match="has no"):
+        S.merge_stores([tmp_path / "a"], tmp_path / "m3", features=["nope"])
+
+
 def test_store_is_readable_with_numpy_alone(tmp_path):
     """The documented format: a foreign writer (plain numpy + json) produces a valid store."""
     (tmp_path / "episodes").mkdir()
