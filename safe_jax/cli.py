@@ -77,6 +77,8 @@ class Evaluate:
     lrs: tuple[float, ...] = (1e-4, 3e-4, 1e-3)
     l2s: tuple[float, ...] = (1e-3, 1e-2, 1e-1)
     epochs: int = 1000
+    lstm_epochs: int | None = None
+    """SAFE-LSTM's epochs if different (its recurrence dominates CPU time)"""
     alpha: float = 0.15
     detector: Path | None = None
 
@@ -192,7 +194,7 @@ def cmd_evaluate(a: Evaluate) -> dict:
     extras = _baseline_extras(a.store) if a.methods == "all" else ()
     batch = _load(a.store, a.feature, extras)
     return run_evaluation(batch, a.out, models=a.models, seeds=a.seeds, lrs=a.lrs, l2s=a.l2s, epochs=a.epochs,
-                          alpha=a.alpha, baselines=a.methods == "all", store_name=str(a.store))
+                          alpha=a.alpha, baselines=a.methods == "all", store_name=str(a.store), lstm_epochs=a.lstm_epochs)
 
 
 def _baseline_extras(store: Path) -> tuple[str, ...]:

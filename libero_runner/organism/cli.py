@@ -105,6 +105,9 @@ class Rollouts:
     features: tuple[str, ...] | None = None
     """aggregated features to record (default: the model's)"""
     policy_seed: int = 0
+    detector: Path | None = None
+    """a SAFE checkpoint (`safe-jax train`) to run live inside the policy's jitted step: every
+    reply then carries its score, threshold and flag, which the store keeps as monitor/*"""
     seed: int = 7
     video: bool = False
     quiet: bool = False
@@ -299,8 +302,9 @@ def run_rollouts(args: Rollouts) -> int:
 
     _setup_logging(args.log)
     try:
-        policy = _policy.load_feature_policy(args.policy, features=args.features, seed=args.policy_seed)
-    except _train.TrainError as e:
+        policy = _policy.load_feature_policy(args.policy, features=args.features, seed=args.policy_seed,
+                                             detector=args.detector)
+    except (_train.TrainError, ValueError) as e:  # CheckpointError (a bad --detector) is a ValueError
         print(f"organism: error: {e}", file=sys.stderr)
         return 1
     cargs = CollectArgs(
