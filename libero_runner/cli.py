@@ -59,6 +59,9 @@ def run_collect(args: CollectArgs) -> int:
 
 
 def run_merge(args: MergeArgs) -> int:
+    if not args.sources:  # e.g. `--features A B src` reads src as a feature: sources go first
+        print("merge: error: no source stores given (put them before --features)", file=sys.stderr)
+        return 1
     try:
         n = merge_stores(list(args.sources), args.out, features=args.features)
     except (StoreError, OSError) as e:
