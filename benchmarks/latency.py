@@ -156,11 +156,7 @@ def _rss_gib() -> dict:
 
 def _jitted_core(mp):
     """MonitoredPolicy's jitted step (sample + features + aggregation [+ detector + band])."""
-    step = getattr(mp, "_step", None)
-    if step is None or not hasattr(mp, "_model_state"):
-        raise RuntimeError("openpi_hooks.policy.MonitoredPolicy no longer exposes its jitted step (_step/_model_state); "
-                           "update benchmarks/latency.py")
-    return step
+    return mp.jitted_step
 
 
 def bench_model(kind: Kind, args: Args) -> dict:

@@ -119,6 +119,19 @@ class MonitoredPolicy(_policy.BasePolicy):
         return ""
 
     @property
+    def jitted_step(self):
+        """The one compiled call behind :meth:`infer`: ``(model_state, rng, observation,
+        monitor_params, monitor_state, noise) -> (outputs, new_monitor_state)`` (sampling,
+        features, aggregation and, with a monitor, the detector step and band compare). For
+        benchmarks that time the device work without the host-side transforms."""
+        return self._step
+
+    @property
+    def model_state(self):
+        """The model's nnx state, the first argument of :attr:`jitted_step`."""
+        return self._model_state
+
+    @property
     def metadata(self) -> dict[str, Any]:
         return {
             **self._policy.metadata,
