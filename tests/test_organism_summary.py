@@ -40,3 +40,16 @@ def test_overlapping_shards_are_refused(tmp_path):
         _write(root, 1, 0, True)
     with pytest.raises(ValueError, match="two of the stores"):
         summary.count_stores([tmp_path / "a", tmp_path / "b"])
+
+
+def test_cli_writes_the_table_and_rejects_a_missing_store(tmp_path, capsys):
+    from libero_runner.organism.cli import main
+
+    _write(tmp_path / "a", 2, 0, True)
+    out = tmp_path / "docs" / "success.md"
+    with pytest.raises(SystemExit) as e:
+        main(["summary", "--stores", str(tmp_path / "a"), "--seen", "2", "--out", str(out)])
+    assert e.value.code == 0 and "| **all seen** | | | **1 / 1** | **100%** |" in out.read_text()
+    with pytest.raises(SystemExit) as e:
+        main(["summary", "--stores", str(tmp_path / "nope")])
+    assert e.value.code == 1 and "error" in capsys.readouterr().err
