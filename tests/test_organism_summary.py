@@ -53,3 +53,15 @@ def test_cli_writes_the_table_and_rejects_a_missing_store(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["summary", "--stores", str(tmp_path / "nope")])
     assert e.value.code == 1 and "error" in capsys.readouterr().err
+
+
+def test_rollouts_with_a_missing_detector_fail_clearly_before_any_episode(tmp_path, capsys):
+    pytest.importorskip("openpi")
+    from libero_runner.organism.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["rollouts", "--policy", str(tmp_path / "pi0"), "--out", str(tmp_path / "out"),
+              "--detector", str(tmp_path / "no_detector")])
+    assert e.value.code == 1
+    assert "no_detector" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
