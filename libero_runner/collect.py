@@ -254,8 +254,11 @@ def run_items(
         expected_features=tuple(str(f) for f in announced),
     )
     env, env_task, consecutive_errors = None, None, 0
+    reseed = getattr(policy, "reseed", None)  # in-process policies: per-episode noise, see episode_seed
     try:
         for item in items:
+            if callable(reseed):
+                reseed(episode_seed(item.task.task_id, item.episode))
             if env is not None and env_task != item.task.task_id:
                 _close_quietly(env)
                 env = None
@@ -295,6 +298,12 @@ def run_items(
         close = getattr(policy, "close", None)
         if close is not None:
             close()
+
+
+def episode_seed(task_id: int, episode: int) -> int:
+    """The policy-noise seed of one (task, episode): a function of the pair alone, so an
+    episode samples the same noise whichever shard or resumed run it lands in."""
+    return int(task_id) * 1_000_003 + int(episode)
 
 
 def _close_quietly(env) -> None:

@@ -81,6 +81,7 @@ class MonitoredPolicy(_policy.BasePolicy):
         self.kind = hook_features.model_kind(model)
         self._sample_kwargs = _with_signature_defaults(model, self.kind, dict(policy._sample_kwargs))
         self._rng = policy._rng
+        self._base_rng = policy._rng  # reseed() derives every episode's stream from it
         self._on_error_flag = on_monitor_error == "flag"
         self.on_monitor_error = on_monitor_error
         self.num_samples = int(num_samples)
@@ -117,6 +118,14 @@ class MonitoredPolicy(_policy.BasePolicy):
         except Exception as e:  # noqa: BLE001 - any failure means the detector cannot run; say why
             return f"detector step fails on a [{dim}] feature: {type(e).__name__}: {e}"
         return ""
+
+    def reseed(self, episode_seed: int) -> None:
+        """Restart the sampling noise from ``fold_in(policy seed, episode_seed)``.
+
+        Without it the noise is one stream per process, so an episode's actions depend on
+        which episodes this process ran before it; the in-process collector calls this at
+        each episode start, so a resumed or sharded collection reproduces an uninterrupted one."""
+        self._rng = jax.random.fold_in(self._base_rng, int(episode_seed))
 
     @property
     def jitted_step(self):

@@ -393,3 +393,19 @@ def test_ctrl_c_keeps_finished_episodes_and_resumes(tmp_path):
     assert 2 <= n < 9
     r = run_cli(*FAKE_CLI, "--out", str(out))
     assert r.returncode == 0 and len(store.read_manifest(out)) == 9
+
+
+@pytest.mark.slow  # two tiny-π0 compiles (~35 s)
+def test_in_process_policy_noise_depends_only_on_the_episode(tmp_path):
+    """A resumed or sharded collection samples each episode's flow noise from (seed, task,
+    episode): episode 1 run alone equals episode 1 run after episode 0 in the same process."""
+    pytest.importorskip("openpi")
+    tiny = PolicySpec(url="tiny:pi0")
+    collect(fake_args(tmp_path / "both", tasks="0", episodes="0-1", max_steps=15, policy=tiny))
+    collect(fake_args(tmp_path / "alone", tasks="0", episodes="1", max_steps=15, policy=tiny))
+    both, alone = store_contents(tmp_path / "both"), store_contents(tmp_path / "alone")
+    key = store.episode_key(0, 1)
+    a, b = both[key][1]["actions"], alone[key][1]["actions"]
+    assert a.shape == b.shape and a.size
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(both[store.episode_key(0, 0)][1]["actions"][:1], a[:1])  # episodes do differ
