@@ -193,16 +193,13 @@ def _demo_spec(args, *, cameras: bool, record_every: int = 5):
                        noise_std=args.noise_std, record_every=record_every, cameras=cameras)
 
 
-def _report(summary: dict, what: str) -> str:
+def _report(counts: list, what: str) -> str:
+    """``counts``: :class:`~libero_runner.organism.summary.TaskCount` per task."""
     lines = [f"{what}: per task (successes / episodes)"]
-    tot_s = tot_n = 0
-    for tid, c in summary.items():
-        n_ok = c["done"] - c["errors"]
-        steps = c["steps"]
-        mean_steps = f", mean {sum(steps) / len(steps):.0f} steps" if steps else ""
-        lines.append(f"  task {tid}: {c['success']}/{n_ok}{mean_steps}" + (f" ({c['errors']} errors)" if c["errors"] else ""))
-        tot_s += c["success"]
-        tot_n += n_ok
+    for c in counts:
+        mean_steps = f", mean {sum(c.success_steps) / len(c.success_steps):.0f} steps" if c.success_steps else ""
+        lines.append(f"  task {c.task_id}: {c.successes}/{c.episodes}{mean_steps}" + (f" ({c.errors} errors)" if c.errors else ""))
+    tot_s, tot_n = sum(c.successes for c in counts), sum(c.episodes for c in counts)
     lines.append(f"  all: {tot_s}/{tot_n} = {tot_s / max(tot_n, 1):.0%}")
     return "\n".join(lines)
 

@@ -171,10 +171,9 @@ def noise_seed(seed: int, task_id: int, episode: int) -> int:
     return int(np.random.SeedSequence([seed, task_id, episode]).generate_state(1)[0])
 
 
-def record_demos(spec: DemoSetSpec, out, *, on_episode=None, should_stop=lambda: False) -> dict:
+def record_demos(spec: DemoSetSpec, out, *, on_episode=None, should_stop=lambda: False) -> list:
     """Record every (task, episode) of ``spec`` not yet in the store ``out`` (resumable: an
-    episode is written atomically when it ends). Returns per-task counts
-    ``{task_id: {"done": n, "success": k, "errors": e}}`` over the store's episodes of ``spec``."""
+    episode is written atomically when it ends). Returns :func:`summarize` of ``spec``."""
     tasks = suites.suite_tasks(spec.suite)
     writer = RolloutWriter(out)
     max_steps = spec.max_steps or suites.SUITE_MAX_STEPS[spec.suite]
@@ -201,17 +200,12 @@ def record_demos(spec: DemoSetSpec, out, *, on_episode=None, should_stop=lambda:
     return summarize(out, spec)
 
 
-def summarize(out, spec: DemoSetSpec | None = None) -> dict:
+def summarize(out, spec: DemoSetSpec | None = None) -> list:
+    """Per-task counts (:class:`~libero_runner.organism.summary.TaskCount`) over the store's
+    episodes of ``spec`` (all of them without one)."""
+    from libero_runner.organism.summary import count_by_task
     from safe_jax.store import read_manifest
 
-    counts: dict[int, dict] = {}
-    for rec in read_manifest(out):
-        if spec is not None and (rec["task_id"] not in spec.tasks or rec["episode_index"] not in spec.episodes):
-            continue
-        c = counts.setdefault(rec["task_id"], {"done": 0, "success": 0, "errors": 0, "steps": []})
-        c["done"] += 1
-        c["success"] += bool(rec["success"])
-        c["errors"] += rec.get("error") is not None
-        if rec["success"]:
-            c["steps"].append(rec.get("num_policy_steps"))
-    return dict(sorted(counts.items()))
+    recs = [r for r in read_manifest(out)
+            if spec is None or (r["task_id"] in spec.tasks and r["episode_index"] in spec.episodes)]
+    return count_by_task(recs)

@@ -20,6 +20,8 @@ class TaskCount:
     episodes: int
     successes: int
     errors: int
+    success_steps: tuple[int, ...] = ()
+    """``num_policy_steps`` of the successes, where the records have it (expert demos)"""
 
     @property
     def rate(self) -> float:
@@ -30,13 +32,15 @@ def count_by_task(records: Iterable[dict]) -> list[TaskCount]:
     """One :class:`TaskCount` per task id (sorted); errored episodes count only as errors."""
     acc: dict[int, dict] = {}
     for r in records:
-        c = acc.setdefault(int(r["task_id"]), {"instruction": r.get("instruction", ""), "n": 0, "s": 0, "e": 0})
+        c = acc.setdefault(int(r["task_id"]), {"instruction": r.get("instruction", ""), "n": 0, "s": 0, "e": 0, "steps": []})
         if r.get("error"):
             c["e"] += 1
             continue
         c["n"] += 1
         c["s"] += bool(r["success"])
-    return [TaskCount(t, c["instruction"], c["n"], c["s"], c["e"]) for t, c in sorted(acc.items())]
+        if r["success"] and r.get("num_policy_steps") is not None:
+            c["steps"].append(int(r["num_policy_steps"]))
+    return [TaskCount(t, c["instruction"], c["n"], c["s"], c["e"], tuple(c["steps"])) for t, c in sorted(acc.items())]
 
 
 def count_stores(stores: Sequence[str | Path]) -> list[TaskCount]:
