@@ -208,7 +208,7 @@ def _intersect(full: dict, like: dict) -> dict:
 def load_params(ckpt_dir: Path, step: int | None = None):
     """(model spec, params as an ``nnx.State``, graphdef, norm stats, tokenizer path) of a trained organism."""
     ckpt_dir = Path(ckpt_dir)
-    spec, _ = read_config(ckpt_dir)
+    spec, cfg = read_config(ckpt_dir)
     model = _model_lib.abstract_model(spec)
     graphdef, state = nnx.split(model)
     mngr = _manager(ckpt_dir)
@@ -219,8 +219,7 @@ def load_params(ckpt_dir: Path, step: int | None = None):
 
     params = _model.restore_params(ckpt_dir / "checkpoints" / str(step) / "params", restore_type=np.ndarray)
     state.replace_by_pure_dict(jax.tree.map(jnp.asarray, params))
-    suite = json.loads((ckpt_dir / CONFIG_FILE).read_text())["suite"]
-    norm_stats = _model_lib.load_norm_stats(ckpt_dir / "assets" / suite)
+    norm_stats = _model_lib.load_norm_stats(ckpt_dir / "assets" / cfg["suite"])
     return spec, graphdef, state, norm_stats, ckpt_dir / "assets" / TOKENIZER_FILE, step
 
 
