@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
 from libero_runner.organism import model as _model_lib
 from libero_runner.organism.demos import DEMO_KIND
-from safe_jax.store import StoreError, read_episode, read_manifest
+from safe_jax.store import EPISODE_DIR, StoreError, read_episode, read_manifest
 
 IMAGE_KEYS = ("base_0_rgb", "left_wrist_0_rgb")  # the third π0 camera slot is a masked blank
 
@@ -84,7 +85,7 @@ def load_training_set(
     raw = []
     for rec in recs:
         try:
-            meta, arrays = read_episode(f"{store}/episodes/{rec['key']}.npz")
+            meta, arrays = read_episode(Path(store) / EPISODE_DIR / f"{rec['key']}.npz")
         except StoreError as e:
             raise DatasetError(str(e)) from e
         raw.append((meta, demo_samples(meta, arrays, spec.action_horizon)))
