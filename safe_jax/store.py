@@ -296,9 +296,7 @@ def load_rollouts(
     (``meta['error']``) are not labelled outcomes and are skipped unless ``include_errors``.
     """
     recs = [r for r in read_manifest(root) if include_errors or not r.get("error")]
-    if not recs:
-        raise StoreError(f"store {root} holds no (error-free) episodes")
-    names = _common_features(recs, root)
+    names = _common_features(recs, root)  # raises if no episode is left
     if feature is None:
         if len(names) != 1:
             raise StoreError(f"store {root} has features {names}; choose one with feature=")
