@@ -124,11 +124,7 @@ def write_store(root: str | Path, cfg: SyntheticConfig = SyntheticConfig()) -> P
 
 
 def is_synthetic(batch: store_lib.RolloutBatch) -> bool:
-    """Whether any rollout was generated here; ``meta['policy']`` may be a dict or (as the
-    LIBERO collector writes it) a plain description string."""
-
-    def marked(m: dict) -> bool:
-        policy = m.get("policy")
-        return bool(m.get("synthetic") or (isinstance(policy, dict) and policy.get("synthetic")))
-
-    return any(marked(m) for m in batch.meta)
+    """Whether any rollout was generated here: :func:`generate` marks every episode's metadata
+    with a top-level ``synthetic: true`` (``meta['policy']`` is free-form: a dict here, a
+    description string from the LIBERO collector)."""
+    return any(m.get("synthetic") for m in batch.meta)
