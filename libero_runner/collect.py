@@ -30,6 +30,7 @@ from libero_runner import suites
 from libero_runner.policies import PolicySpec, PolicyUnreachable, make_policy
 from libero_runner.rollout import EpisodeResult, Protocol, run_episode
 from safe_jax.store import RolloutWriter, StoreError, episode_key, read_manifest
+from safe_jax.errors import SafeJaxError
 
 # One line per finished episode, for background runs that log to a file instead of a bar.
 log = logging.getLogger(__name__)
@@ -37,7 +38,7 @@ log = logging.getLogger(__name__)
 COLLECTOR_VERSION = 1
 
 
-class CollectError(RuntimeError):
+class CollectError(SafeJaxError, RuntimeError):
     """Collection cannot go on (bad arguments, server unreachable, store not writable ...)."""
 
 

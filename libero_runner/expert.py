@@ -30,6 +30,7 @@ import enum
 import functools
 
 import numpy as np
+from safe_jax.errors import SafeJaxError
 
 POS_SCALE = 0.05  # metres per unit of OSC_POSE position action
 ROT_SCALE = 0.5  # radians per unit of OSC_POSE rotation action
@@ -43,7 +44,7 @@ PAD_ABOVE_SITE = 0.004
 FINGER_BELOW_SITE = 0.011
 
 
-class ExpertError(ValueError):
+class ExpertError(SafeJaxError, ValueError):
     """The task is not one this expert can solve (e.g. its goal is not 'object in region')."""
 
 

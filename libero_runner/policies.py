@@ -18,17 +18,18 @@ from typing import Annotated, Any, Protocol
 
 import numpy as np
 import tyro
+from safe_jax.errors import SafeJaxError
 
 
 class Policy(Protocol):
     def infer(self, obs: dict) -> dict: ...
 
 
-class PolicyError(RuntimeError):
+class PolicyError(SafeJaxError, RuntimeError):
     """One request failed (the server replied with an error, or dropped the connection)."""
 
 
-class PolicyUnreachable(RuntimeError):
+class PolicyUnreachable(SafeJaxError, RuntimeError):
     """The policy server could not be reached within the configured retries."""
 
 

@@ -11,6 +11,7 @@ import dataclasses
 import functools
 import io
 import os
+from safe_jax.errors import SafeJaxError
 
 # openpi's LIBERO example: the loop runs while t < max_steps + num_steps_wait.
 SUITE_MAX_STEPS = {
@@ -22,7 +23,7 @@ SUITE_MAX_STEPS = {
 }
 
 
-class SuiteError(ValueError):
+class SuiteError(SafeJaxError, ValueError):
     """A suite name, task range or episode range that does not exist; the message says which."""
 
 

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Iterable
+from safe_jax.errors import SafeJaxError
 
 
-class OpenpiVersionError(RuntimeError):
+class OpenpiVersionError(SafeJaxError, RuntimeError):
     """The installed openpi does not look like the version the hooks support."""
 
 

@@ -33,6 +33,7 @@ from openpi.policies import policy as _policy
 from openpi_hooks import features as hook_features
 from openpi_hooks import guards, jax_cache
 from openpi_hooks import pi0_fast_features
+from safe_jax.errors import SafeJaxError
 
 logger = logging.getLogger(__name__)
 
@@ -41,7 +42,7 @@ SAFE_PREFIX = "safe/"
 REQUEST_KEYS = ("safe/episode_id", "safe/reset", "safe/return_features")
 
 
-class ObservationError(ValueError):
+class ObservationError(SafeJaxError, ValueError):
     """The client's observation is malformed (missing key, wrong shape / dtype); the message says which."""
 
 

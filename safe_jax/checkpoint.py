@@ -18,12 +18,13 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from safe_jax import detectors as det_lib
+from safe_jax.errors import SafeJaxError
 from safe_jax.store import json_default
 
 CHECKPOINT_FORMAT = "safe-jax-detector/1"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(SafeJaxError, ValueError):
     pass
 
 

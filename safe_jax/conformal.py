@@ -60,11 +60,32 @@ class Bands:
     width: np.ndarray  # [A, T] h(t)
     w: np.ndarray  # [A]
 
+    def index(self, alpha: float) -> int:
+        """Row of ``alpha`` in this band's α grid (see :func:`alpha_index`)."""
+        return alpha_index(self.alphas, alpha)
+
     def at(self, alpha: float) -> np.ndarray:
-        i = int(np.argmin(np.abs(self.alphas - alpha)))
-        if abs(self.alphas[i] - alpha) > 1e-9:
-            raise KeyError(f"alpha {alpha} was not calibrated; have {self.alphas.tolist()}")
-        return self.upper[i]
+        return self.upper[self.index(alpha)]
+
+
+# α grids are stored as float32 (0.15 → 0.15000000596), so "the same α" means within this.
+ALPHA_TOL = 1e-6
+
+
+def alpha_index(alphas, alpha: float) -> int:
+    """The one place a calibrated α is looked up: the row of ``alpha`` in ``alphas``.
+
+    Raises ``KeyError`` naming the calibrated grid when ``alpha`` is not in it (within
+    :data:`ALPHA_TOL`), or is not a finite number: silently using the nearest band would
+    change the false-alarm rate the user asked for."""
+    grid = np.asarray(alphas, np.float64).reshape(-1)
+    a = float(alpha)
+    if grid.size and np.isfinite(a):
+        i = int(np.argmin(np.abs(grid - a)))
+        if abs(grid[i] - a) <= ALPHA_TOL:
+            return i
+    shown = [round(float(x), 6) for x in grid]
+    raise KeyError(f"alpha {alpha} was not calibrated; calibrated alphas: {shown}")
 
 
 @jax.jit

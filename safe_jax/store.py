@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from safe_jax.errors import SafeJaxError
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.jsonl"
@@ -43,7 +44,7 @@ REQUIRED_META = ("task_id", "task_name", "instruction", "episode_index", "init_s
 _KEY_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 
-class StoreError(ValueError):
+class StoreError(SafeJaxError, ValueError):
     """A rollout store or episode is malformed; the message names the problem."""
 
 

@@ -32,6 +32,7 @@ import optax
 
 from libero_runner.organism import dataset as _dataset
 from libero_runner.organism import model as _model_lib
+from safe_jax.errors import SafeJaxError
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +40,7 @@ CONFIG_FILE = "organism.json"
 TOKENIZER_FILE = "tokenizer.model"
 
 
-class TrainError(ValueError):
+class TrainError(SafeJaxError, ValueError):
     """Training cannot start or resume (mismatched checkpoint, no data); the message says why."""
 
 

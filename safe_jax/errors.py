@@ -1,0 +1,14 @@
+"""The project's own exceptions: bad input a user can fix, reported as one line.
+
+Every package's error classes derive from :class:`SafeJaxError`, so the one ``safe-jax``
+dispatcher can print ``safe-jax <command>: error: <message>`` and exit 1 for all of them,
+and keep tracebacks for real bugs (or for ``--debug``). Each class still derives from the
+builtin it stood for before (``ValueError``, ``RuntimeError``), so existing ``except`` clauses
+keep working.
+"""
+
+from __future__ import annotations
+
+
+class SafeJaxError(Exception):
+    """Base class: a problem with the user's input, data or environment, stated in one line."""
