@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from libero_runner.expert import ExpertConfig, grip_target, plan_grasp, rotation_to_axis_angle
+from libero_runner.organism.expert import ExpertConfig, grip_target, plan_grasp, rotation_to_axis_angle
 
 
 def _box_points(center, size, yaw):
@@ -61,7 +61,7 @@ def test_axis_angle_matches_scipy(angle):
 
 
 def test_noise_leaves_gripper_alone_and_stays_in_range():
-    from libero_runner.expert import PickPlaceExpert
+    from libero_runner.organism.expert import PickPlaceExpert
 
     expert = PickPlaceExpert.__new__(PickPlaceExpert)  # no task needed for the noise model
     expert.config = ExpertConfig(noise_std=0.5)
@@ -79,7 +79,7 @@ def test_noise_leaves_gripper_alone_and_stays_in_range():
 @pytest.mark.libero
 def test_goal_is_read_from_the_bddl_file():
     pytest.importorskip("libero")
-    from libero_runner.expert import ExpertError, pick_place_goal
+    from libero_runner.organism.expert import ExpertError, pick_place_goal
     from libero_runner.suites import suite_tasks
 
     tasks = suite_tasks("libero_object")
@@ -99,7 +99,7 @@ def test_expert_succeeds_on_a_real_libero_object_episode():
     pytest.importorskip("libero")
     from libero_runner.organism.demos import DemoProtocol, record_demo
     from libero_runner.env import LiberoEnv
-    from libero_runner.expert import PickPlaceExpert
+    from libero_runner.organism.expert import PickPlaceExpert
     from libero_runner.suites import suite_tasks
 
     task = suite_tasks("libero_object")[1]

@@ -4,16 +4,16 @@ as openpi's LeRobot loader clamps its action window to the episode)."""
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 
 from libero_runner.organism import model as _model_lib
 from libero_runner.organism.demos import DEMO_KIND
-from safe_jax.store import EPISODE_DIR, StoreError, read_episode, read_manifest
 from safe_jax.errors import SafeJaxError
+from safe_jax.store import EPISODE_DIR, StoreError, read_episode, read_manifest
 
 IMAGE_KEYS = ("base_0_rgb", "left_wrist_0_rgb")  # the third π0 camera slot is a masked blank
 

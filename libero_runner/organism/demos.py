@@ -1,6 +1,6 @@
 """Expert demonstrations in openpi's LIBERO observation format, recorded into a rollout store.
 
-One demo = one episode of :class:`~libero_runner.expert.PickPlaceExpert` under openpi's LIBERO
+One demo = one episode of :class:`~libero_runner.organism.expert.PickPlaceExpert` under openpi's LIBERO
 protocol (``num_steps_wait`` dummy steps, then up to the suite's ``max_steps``), with the policy
 observation (agentview + wrist images rotated and resized to 224, 8-D state, the prompt) taken
 every ``record_every`` steps, i.e. at the steps a policy with ``replan_steps = record_every``
@@ -31,8 +31,8 @@ import numpy as np
 
 from libero_runner import suites
 from libero_runner.env import DUMMY_ACTION, LiberoEnv
-from libero_runner.expert import ExpertConfig, PickPlaceExpert
 from libero_runner.observation import policy_request, robot_state
+from libero_runner.organism.expert import ExpertConfig, PickPlaceExpert
 from safe_jax.store import RolloutWriter, episode_key
 
 log = logging.getLogger(__name__)

@@ -15,14 +15,15 @@ from pathlib import Path
 import flax.nnx as nnx
 import jax
 import numpy as np
-
 from openpi import transforms as _transforms
 from openpi.models import model as _model
 from openpi.models import pi0 as _pi0
 from openpi.models import pi0_config as _pi0_config
 from openpi.policies import libero_policy as _libero_policy
 from openpi.shared import normalize as _normalize
-from openpi_hooks import tiny
+
+from openpi_hooks.local_tokenizer import LocalPaligemmaTokenizer
+from openpi_hooks.siglip_variant import SiglipVariantPi0
 
 LIBERO_ACTION_DIM = 7  # what the env executes; the model's action_dim pads it
 
@@ -55,13 +56,13 @@ class ModelSpec:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str) -> "ModelSpec":
+    def from_json(cls, text: str) -> ModelSpec:
         return cls(**json.loads(text))
 
 
 def make_model(spec: ModelSpec, seed: int = 0) -> _pi0.Pi0:
     """A freshly initialised ``Pi0`` (subclass that only swaps the SigLIP variant)."""
-    return tiny.TinySiglipPi0(spec.pi0_config(), rngs=nnx.Rngs(jax.random.key(seed)), variant=spec.siglip_variant)
+    return SiglipVariantPi0(spec.pi0_config(), rngs=nnx.Rngs(jax.random.key(seed)), variant=spec.siglip_variant)
 
 
 def abstract_model(spec: ModelSpec) -> _pi0.Pi0:
@@ -77,10 +78,10 @@ def param_count_state(state) -> int:
     return int(sum(np.prod(x.shape) for x in jax.tree.leaves(state)))
 
 
-def tokenizer(spec: ModelSpec, model_path: Path | None = None) -> tiny.TinyPaligemmaTokenizer:
+def tokenizer(spec: ModelSpec, model_path: Path | None = None) -> LocalPaligemmaTokenizer:
     """openpi's PaliGemma prompt tokenizer over a small local sentencepiece model (the real one
     downloads its model, which this machine cannot); a trained organism keeps its own copy."""
-    return tiny.TinyPaligemmaTokenizer(spec.max_token_len, model_path=model_path)
+    return LocalPaligemmaTokenizer(spec.max_token_len, model_path=model_path)
 
 
 def input_transforms(spec: ModelSpec, norm_stats: dict, tokenizer_path: Path | None = None) -> list:

@@ -6,8 +6,8 @@ episodes run, never a chosen subset.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterable, Sequence
+import dataclasses
 from pathlib import Path
 
 from safe_jax.store import read_manifest

@@ -20,9 +20,9 @@ import dataclasses
 import functools
 import json
 import logging
+from pathlib import Path
 import shutil
 import time
-from pathlib import Path
 
 import flax.nnx as nnx
 import jax
@@ -101,7 +101,7 @@ def split_model(model, train_embedding: bool):
 # functions are reused within a process (lru_cache) so that each compiles once.
 # (A GraphDef is not hashable: the cache is keyed by the specs the graphdef is built from.)
 @functools.lru_cache(maxsize=8)
-def compiled_train_step(spec: _model_lib.ModelSpec, optim: "OptimConfig"):
+def compiled_train_step(spec: _model_lib.ModelSpec, optim: OptimConfig):
     """(graphdef, optimizer, jitted step) for models of ``spec``."""
     graphdef = _graphdef(spec, optim.train_embedding)
     tx = make_optimizer(optim)
@@ -118,7 +118,7 @@ def compiled_eval_loss(spec: _model_lib.ModelSpec, train_embedding: bool = False
     fn = make_eval_loss(_graphdef(spec, train_embedding))
 
     def eval_loss(params, frozen, batch, rng):
-        from openpi_hooks.tiny import persistent_cache_disabled
+        from openpi_hooks.jax_cache import persistent_cache_disabled
 
         with persistent_cache_disabled():
             return fn(params, frozen, batch, rng)
@@ -184,7 +184,7 @@ def _restore(mngr, step: int, params, frozen, opt_state):
     import orbax.checkpoint as ocp
 
     leaves, treedef = jax.tree.flatten(opt_state)
-    as_np = lambda x: np.zeros(x.shape, x.dtype)  # noqa: E731
+    as_np = lambda x: np.zeros(x.shape, x.dtype)
     full = nnx.State.merge(frozen, params)
     target = {
         "params": {"params": jax.tree.map(as_np, full.to_pure_dict())},
@@ -266,7 +266,7 @@ def train(
     if (out / CONFIG_FILE).exists():
         old = json.loads((out / CONFIG_FILE).read_text())
         # a longer run may continue a shorter one (its lr schedule then follows the new length)
-        same = lambda k: old.get(k) == record.get(k) or (  # noqa: E731
+        same = lambda k: old.get(k) == record.get(k) or (
             k == "optim" and {**old[k], "num_steps": 0} == {**record[k], "num_steps": 0})
         diff = sorted(k for k in set(old) | set(record) if k != "store" and not same(k))
         if diff:
@@ -278,9 +278,9 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     _model_lib.save_norm_stats(out / "assets" / suite, data.norm_stats)
     if not (out / "assets" / TOKENIZER_FILE).exists():  # the samples above were tokenised with it
-        from openpi_hooks import tiny
+        from openpi_hooks.local_tokenizer import sentencepiece_model
 
-        shutil.copyfile(tiny.tiny_tokenizer_model(), out / "assets" / TOKENIZER_FILE)
+        shutil.copyfile(sentencepiece_model(), out / "assets" / TOKENIZER_FILE)
     (out / CONFIG_FILE).write_text(json.dumps(record, indent=1, sort_keys=True))
 
     model = _model_lib.make_model(spec, seed=optim.seed)
@@ -303,7 +303,7 @@ def train(
 
         bar = tqdm(total=optim.num_steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
     step = start
-    from openpi_hooks.tiny import persistent_cache_disabled
+    from openpi_hooks.jax_cache import persistent_cache_disabled
 
     try:
         with persistent_cache_disabled():  # the first step compiles the train step

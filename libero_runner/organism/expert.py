@@ -30,6 +30,7 @@ import enum
 import functools
 
 import numpy as np
+
 from safe_jax.errors import SafeJaxError
 
 POS_SCALE = 0.05  # metres per unit of OSC_POSE position action
@@ -98,7 +99,7 @@ class PickPlaceGoal:
     container: str  # the object owning the region, e.g. "basket_1"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def pick_place_goal(bddl_file: str) -> PickPlaceGoal:
     """The (object, region) of a task whose goal is a single ``(In obj region)`` predicate."""
     from libero.libero.envs.bddl_utils import robosuite_parse_problem
@@ -280,7 +281,7 @@ class PickPlaceExpert:
             xy_err = np.linalg.norm(pos[:2] - plan.center)
             if self.phase == Phase.APPROACH:
                 z = max(c.safe_height, pos[2]) if xy_err > 0.03 else c.safe_height
-                if xy_err < c.xy_tolerance and yaw_err < c.yaw_tolerance and abs(pos[2] - z) < 0.03 or timed_out:
+                if (xy_err < c.xy_tolerance and yaw_err < c.yaw_tolerance and abs(pos[2] - z) < 0.03) or timed_out:
                     self._next(Phase.DESCEND)
                 return self._goto(pos, R, [*plan.center, z], plan.yaw, -1.0, c.max_speed)
             # DESCEND: keep tracking the grasp point; slow down near the object, and do not go
