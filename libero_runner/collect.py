@@ -72,7 +72,16 @@ class CollectArgs:
     video: bool = False
     """Also write <out>/videos/<key>.mp4 (agentview | wrist, the frames the policy saw)."""
     workers: int = 1
-    """Simulator processes (each builds its own env and policy client)."""
+    """Simulator processes (each builds its own env and policy client); with --backend ray, Ray workers."""
+    backend: Literal["local", "ray"] = "local"
+    """'local': worker processes on this machine. 'ray': Ray workers (one simulator each, on any node of the
+    cluster); this process stays the store's only writer."""
+    ray_address: str | None = None
+    """Ray cluster to join ('auto', 'host:6379', 'ray://host:10001'); default: start Ray on this machine."""
+    ray_worker_cpus: float = 1.0
+    """CPUs Ray reserves per worker (one simulator; its rendering is single-threaded)."""
+    max_attempts: int = 3
+    """Ray: runs of an episode whose worker died (kill -9, OOM, node lost) before it is stored as an error."""
     return_features: bool = True
     """Ask the server for its aggregated features (``safe/return_features``)."""
     retry_errors: bool = False
@@ -105,6 +114,7 @@ class CollectSummary:
     successes: int = 0
     errors: int = 0
     skipped: int = 0
+    retried: int = 0  # episodes re-run because their worker died (Ray backend)
     interrupted: bool = False
     missing: list[str] = dataclasses.field(default_factory=list)
 
@@ -138,7 +148,7 @@ def plan_work(args: CollectArgs) -> list[WorkItem]:
     """All (task, episode) pairs selected by the arguments, checked against the package."""
     if args.sim != "fake":
         suites.check_suite(args.suite)
-    for name in ("num_steps_wait", "replan_steps", "workers", "episodes_per_task"):
+    for name in ("num_steps_wait", "replan_steps", "workers", "episodes_per_task", "max_attempts"):
         if getattr(args, name) < (0 if name == "num_steps_wait" else 1):
             raise suites.SuiteError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     tasks = suite_task_list(args)
@@ -232,6 +242,87 @@ def _write_video(root: Path, key: str, frames: list[np.ndarray], fps: float) -> 
     return f"videos/{key}.mp4"
 
 
+def error_result(episode_id: str, error: str, source: str) -> EpisodeResult:
+    """An episode that never ran (its env could not be built, its worker kept dying): stored as an error."""
+    return EpisodeResult(
+        {"episode_id": episode_id, "success": False, "error": error, "error_source": source,
+         "server_errors": [], "problems": [], "num_env_steps": 0},
+        {"env_step": np.zeros(0, np.int32), "actions": np.zeros((0, 0, 0), np.float32)},
+        [],
+    )
+
+
+class EpisodeRunner:
+    """One simulator and one policy, reused across episodes: the env is rebuilt only when the task
+    changes or after an env fault. The local collector's loop and every Ray worker run episodes
+    through it, so both backends record the same episodes."""
+
+    def __init__(self, args: CollectArgs, *, env_factory: Callable | None = None, policy=None):
+        self.args = args
+        self._env_factory = env_factory or (lambda task: make_env(args, task))
+        self.policy = policy if policy is not None else make_policy(args.policy)
+        announced = (getattr(self.policy, "metadata", None) or {}).get("safe/features") or ()
+        self.protocol = Protocol(
+            max_steps=max_steps_for(args),
+            num_steps_wait=args.num_steps_wait,
+            replan_steps=args.replan_steps,
+            resize=args.resize,
+            return_features=args.return_features,
+            expected_features=tuple(str(f) for f in announced),
+        )
+        self._env, self._env_task = None, None
+        self._reseed = getattr(self.policy, "reseed", None)  # in-process policies: per-episode noise, see episode_seed
+
+    def run(self, item: WorkItem) -> tuple[dict, dict[str, np.ndarray], list[np.ndarray]]:
+        """One episode: (store metadata, arrays, video frames). Raises only :class:`PolicyUnreachable`."""
+        args = self.args
+        if callable(self._reseed):
+            self._reseed(episode_seed(item.task.task_id, item.episode))
+        if self._env is not None and self._env_task != item.task.task_id:
+            _close_quietly(self._env)
+            self._env = None
+        attempt = f"{args.suite}/{item.key}#{os.getpid()}.{time.time_ns() % 10**9}"
+        if self._env is None:
+            try:
+                self._env, self._env_task = self._env_factory(item.task), item.task.task_id
+            except Exception as e:
+                self._env = None
+                result = error_result(attempt, f"create: {type(e).__name__}: {e}", "env")
+        if self._env is not None:
+            result = run_episode(
+                self._env, self.policy, prompt=item.task.instruction, init_state_index=item.episode,
+                protocol=self.protocol, episode_id=attempt, video=args.video,
+            )
+            if result.meta.get("error_source") == "env":
+                _close_quietly(self._env)  # its state is unknown after a fault: rebuild it for the next episode
+                self._env = None
+        return _episode_meta(args, item, result, self.policy), result.arrays, result.frames
+
+    def close(self) -> None:
+        if self._env is not None:
+            _close_quietly(self._env)
+            self._env = None
+        close = getattr(self.policy, "close", None)
+        if close is not None:
+            close()
+
+
+def error_streak(streak: int, meta: dict, limit: int) -> int:
+    """The run of consecutive errored episodes after ``meta``; too long a run stops the collection."""
+    streak = streak + 1 if meta.get("error") else 0
+    if streak >= limit:
+        raise CollectError(
+            f"{streak} episodes in a row ended in an error; the last: {meta['error']} "
+            "(fix the setup and rerun: errored episodes are re-run with --retry-errors)"
+        )
+    return streak
+
+
+def write_video(args: CollectArgs, item: WorkItem, meta: dict, frames: list[np.ndarray]) -> None:
+    if args.video and frames:
+        meta["video"] = _write_video(Path(args.out), item.key, frames, 20.0 / args.replan_steps)
+
+
 def run_items(
     args: CollectArgs,
     items: Sequence[WorkItem],
@@ -243,62 +334,16 @@ def run_items(
     """Run ``items`` in order, handing each finished episode to ``emit(item, meta, arrays)``.
 
     Raises :class:`PolicyUnreachable` or :class:`CollectError` when going on makes no sense."""
-    env_factory = env_factory or (lambda task: make_env(args, task))
-    policy = policy if policy is not None else make_policy(args.policy)
-    announced = (getattr(policy, "metadata", None) or {}).get("safe/features") or ()
-    protocol = Protocol(
-        max_steps=max_steps_for(args),
-        num_steps_wait=args.num_steps_wait,
-        replan_steps=args.replan_steps,
-        resize=args.resize,
-        return_features=args.return_features,
-        expected_features=tuple(str(f) for f in announced),
-    )
-    env, env_task, consecutive_errors = None, None, 0
-    reseed = getattr(policy, "reseed", None)  # in-process policies: per-episode noise, see episode_seed
+    runner = EpisodeRunner(args, env_factory=env_factory, policy=policy)
+    streak = 0
     try:
         for item in items:
-            if callable(reseed):
-                reseed(episode_seed(item.task.task_id, item.episode))
-            if env is not None and env_task != item.task.task_id:
-                _close_quietly(env)
-                env = None
-            attempt = f"{args.suite}/{item.key}#{os.getpid()}.{time.time_ns() % 10**9}"
-            if env is None:
-                try:
-                    env, env_task = env_factory(item.task), item.task.task_id
-                except Exception as e:
-                    env = None
-                    result = EpisodeResult(
-                        {"episode_id": attempt, "success": False, "error": f"create: {type(e).__name__}: {e}",
-                         "error_source": "env", "server_errors": [], "problems": [], "num_env_steps": 0},
-                        {"env_step": np.zeros(0, np.int32), "actions": np.zeros((0, 0, 0), np.float32)},
-                        [],
-                    )
-            if env is not None:
-                result = run_episode(
-                    env, policy, prompt=item.task.instruction, init_state_index=item.episode,
-                    protocol=protocol, episode_id=attempt, video=args.video,
-                )
-                if result.meta.get("error_source") == "env":
-                    _close_quietly(env)  # its state is unknown after a fault: rebuild it for the next episode
-                    env = None
-            meta = _episode_meta(args, item, result, policy)
-            if args.video and result.frames:
-                meta["video"] = _write_video(Path(args.out), item.key, result.frames, 20.0 / args.replan_steps)
-            emit(item, meta, result.arrays)
-            consecutive_errors = consecutive_errors + 1 if meta.get("error") else 0
-            if consecutive_errors >= args.max_consecutive_errors:
-                raise CollectError(
-                    f"{consecutive_errors} episodes in a row ended in an error; the last: {meta['error']} "
-                    "(fix the setup and rerun: errored episodes are re-run with --retry-errors)"
-                )
+            meta, arrays, frames = runner.run(item)
+            write_video(args, item, meta, frames)
+            emit(item, meta, arrays)
+            streak = error_streak(streak, meta, args.max_consecutive_errors)
     finally:
-        if env is not None:
-            _close_quietly(env)
-        close = getattr(policy, "close", None)
-        if close is not None:
-            close()
+        runner.close()
 
 
 def episode_seed(task_id: int, episode: int) -> int:
@@ -318,16 +363,22 @@ def _close_quietly(env) -> None:
 
 
 class _Progress:
-    def __init__(self, sizes: Sequence[int], quiet: bool):
+    def __init__(self, sizes: Sequence[int], quiet: bool, names: Sequence[str] | None = None):
         from tqdm import tqdm
 
+        names = names or [f"worker {i}" for i in range(len(sizes))]
         self.bars = [
-            tqdm(total=n, position=i, desc=f"worker {i}", unit="ep", leave=True, disable=quiet, dynamic_ncols=True)
+            tqdm(total=n, position=i, desc=names[i], unit="ep", leave=True, disable=quiet, dynamic_ncols=True)
             for i, n in enumerate(sizes)
         ]
+        self.names = list(names)
         self.counts = [[0, 0, 0] for _ in sizes]  # finished, successes, errors
+        self.t0 = time.monotonic()
 
-    def update(self, worker: int, meta: dict) -> None:
+    def episodes_per_hour(self) -> float:
+        return 3600.0 * sum(c[0] for c in self.counts) / max(time.monotonic() - self.t0, 1e-9)
+
+    def update(self, worker: int, meta: dict, where: str | None = None) -> None:
         c = self.counts[worker]
         c[0] += 1
         c[1] += bool(meta.get("success"))
@@ -337,10 +388,11 @@ class _Progress:
         rate = f"{100.0 * c[1] / ok:.0f}%" if ok else "-"
         bar.set_postfix_str(f"success {c[1]}/{ok} ({rate}) errors {c[2]}", refresh=False)
         bar.update(1)
-        log.info("worker %d: task %s episode %s success=%s steps=%s %.1fs%s | %d/%d done, success %d/%d (%s)", worker,
-                 meta.get("task_id"), meta.get("episode_index"),
+        log.info("%s: task %s episode %s success=%s steps=%s %.1fs%s | %d/%d done, success %d/%d (%s), %.0f episodes/h",
+                 where or self.names[worker], meta.get("task_id"), meta.get("episode_index"),
                  meta.get("success"), meta.get("num_env_steps"), meta.get("duration_s") or 0.0,
-                 f" error={meta['error']}" if meta.get("error") else "", c[0], bar.total, c[1], ok, rate)
+                 f" error={meta['error']}" if meta.get("error") else "", c[0], bar.total, c[1], ok, rate,
+                 self.episodes_per_hour())
 
     def close(self) -> None:
         for b in self.bars:
@@ -367,15 +419,16 @@ def collect(
     summary = CollectSummary(skipped=len(items) - len(todo))
     if not todo:
         return summary
-    shards = split_work(todo, args.workers)
-    if len(shards) == 1 and policy is None:
+    on_ray = args.backend == "ray"
+    shards = [list(todo)] if on_ray else split_work(todo, args.workers)  # Ray hands out episodes one at a time
+    if len(shards) == 1 and policy is None and not on_ray:
         try:  # connect before drawing progress bars: an absent server is then the only output
             policy = make_policy(args.policy)
         except PolicyUnreachable as e:
             raise CollectError(str(e)) from None
-    progress = _Progress([len(s) for s in shards], args.quiet)
+    progress = _Progress([len(s) for s in shards], args.quiet, names=["ray"] if on_ray else None)
 
-    def write(worker: int, meta: dict, arrays: dict) -> None:
+    def write(worker: int, meta: dict, arrays: dict, where: str | None = None) -> None:
         try:
             writer.write_episode(meta, arrays)
         except StoreError as e:
@@ -383,10 +436,16 @@ def collect(
         summary.written += 1
         summary.successes += bool(meta.get("success"))
         summary.errors += bool(meta.get("error"))
-        progress.update(worker, meta)
+        progress.update(worker, meta, where)
 
     try:
-        if len(shards) == 1:
+        if on_ray:
+            if policy is not None:  # a live policy object cannot be shipped to other processes
+                raise CollectError("a policy override needs --backend local; Ray workers build theirs from --policy")
+            from libero_runner.ray_backend import collect_on_ray
+
+            collect_on_ray(args, todo, lambda m, a: write(0, m, a, m.get("worker")), summary, env_factory=env_factory)
+        elif len(shards) == 1:
             run_items(args, shards[0], lambda it, m, a: write(0, m, a), env_factory=env_factory, policy=policy)
         else:
             if env_factory is not None or policy is not None:  # they cannot cross a process boundary
@@ -407,6 +466,7 @@ def _worker_main(wid: int, args: CollectArgs, items: list[WorkItem], out_q) -> N
     # Ctrl-C is the parent's to handle (it stops us); die with the parent, even on kill -9.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent()
+    args = dataclasses.replace(args, policy=args.policy.for_worker(wid))  # spread over --policy.servers
     try:
         run_items(args, items, lambda it, m, a: out_q.put(("episode", wid, m, a)))
         out_q.put(("done", wid, None, None))

@@ -41,6 +41,8 @@ class PolicySpec:
     policy loaded in this process)."""
 
     url: Annotated[str, tyro.conf.arg(aliases=("--policy",))] = "ws://127.0.0.1:8000"
+    servers: str | None = None
+    """several policy servers, 'host:port,host:port' (replaces the url): worker i talks to server i mod n"""
     config: str | None = None
     """openpi training config name (e.g. pi0_libero), to load the policy in this process"""
     dir: str | None = None
@@ -59,6 +61,24 @@ class PolicySpec:
     # A single inference call that takes longer than this is a failed request.
     infer_timeout_s: float = 300.0
 
+    def server_urls(self) -> list[str]:
+        """``--policy.servers`` as websocket urls; one clear error for a malformed entry."""
+        urls = []
+        for entry in (self.servers or "").split(","):
+            entry = entry.strip()
+            host, _, port = entry.removeprefix("ws://").rpartition(":")
+            if not host or not port.isdigit() or not 0 < int(port) < 65536:
+                raise ValueError(f"--policy.servers entry {entry!r} is not host:port (in {self.servers!r})")
+            urls.append(f"ws://{host}:{port}")
+        return urls
+
+    def for_worker(self, index: int) -> PolicySpec:
+        """The spec worker ``index`` runs: its share of ``--policy.servers`` (round robin), else this one."""
+        if not self.servers:
+            return self
+        urls = self.server_urls()
+        return dataclasses.replace(self, url=urls[index % len(urls)], servers=None)
+
     def describe(self) -> str:
         if self.config or self.dir:
             return f"in-process openpi config={self.config} dir={self.dir}"
@@ -66,6 +86,7 @@ class PolicySpec:
 
 
 def make_policy(spec: PolicySpec) -> Policy:
+    spec = spec.for_worker(0)  # a single process talks to the first of --policy.servers
     if spec.config or spec.dir:
         if not (spec.config and spec.dir):
             raise ValueError("an in-process policy needs both --policy.config and --policy.dir")
