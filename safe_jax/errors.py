@@ -12,3 +12,11 @@ from __future__ import annotations
 
 class SafeJaxError(Exception):
     """Base class: a problem with the user's input, data or environment, stated in one line."""
+
+
+class ConfigError(SafeJaxError):
+    """A configuration value out of its range (α outside (0, 1), epochs < 1, an empty grid, a port ...).
+
+    Deliberately not a ``ValueError``: tyro catches ``ValueError`` raised while it builds a config
+    and prints its own multi-line box (exit 2); this one reaches the ``safe-jax`` dispatcher, which
+    prints the project's one-line error (exit 1)."""
