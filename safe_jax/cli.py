@@ -161,7 +161,7 @@ def cmd_calibrate(a: Calibrate) -> Path:
     for k in ("format", "detector", "feature", "alpha", "alphas"):
         meta.pop(k, None)
     checkpoint.save_detector(a.detector, det.config, det.params, feature_name=det.feature_name, meta=meta,
-                             alphas=bands.alphas, bands=bands.upper, alpha=alpha)
+                             alphas=bands.alphas, bands=bands.upper, alpha=alpha, overwrite=True)
     print(f"calibrated {a.detector} on {rows.size} successful rollouts (α={alpha})")
     return a.detector
 

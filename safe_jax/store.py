@@ -23,16 +23,19 @@ self-describing). Only numpy and json are needed to write a store; see README "R
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping, Sequence
+import contextlib
 import dataclasses
 import json
 import os
+from pathlib import Path
 import re
 import tempfile
-from collections.abc import Iterable, Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
+from jaxtyping import Bool, Float, Int
 import numpy as np
+
 from safe_jax.errors import SafeJaxError
 
 SCHEMA_VERSION = 1
@@ -86,10 +89,8 @@ def _atomic_write_bytes(path: Path, write_fn) -> None:
         os.chmod(tmp, 0o644)  # mkstemp makes 0600; a store is data other users read
         os.replace(tmp, path)
     except BaseException:
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        except FileNotFoundError:
-            pass
         raise
 
 
@@ -107,10 +108,18 @@ class RolloutWriter:
             (self.root / EPISODE_DIR).mkdir(parents=True, exist_ok=True)
         elif not (self.root / EPISODE_DIR).is_dir():
             raise StoreError(f"{self.root} is not a rollout store (no '{EPISODE_DIR}/' directory)")
+        self._sweep_temp_files()
+
+    def _sweep_temp_files(self) -> None:
+        """Remove what writers killed mid-write left (``.KEY.npz.*.tmp``, see _atomic_write_bytes):
+        never a complete episode, and one writer per store means none is in flight now."""
+        for p in (self.root / EPISODE_DIR).glob(".*.npz.*.tmp"):
+            if p.is_file() and not p.is_symlink():
+                p.unlink()
 
     def done_keys(self) -> set[str]:
         """Keys of episodes whose file is complete on disk (the file is the source of truth)."""
-        return {p.stem for p in (self.root / EPISODE_DIR).glob("*.npz")}
+        return set(_episode_files(self.root))
 
     def write_episode(self, meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> str:
         """Write one episode atomically, then record it in the manifest. Returns its key."""
@@ -120,8 +129,8 @@ class RolloutWriter:
         meta["success"] = bool(meta["success"])
         meta["num_steps"] = int(np.asarray(arrays["env_step"]).shape[0])
         key = meta.setdefault("key", episode_key(meta["task_id"], meta["episode_index"]))
-        if not _KEY_RE.match(key):
-            raise StoreError(f"episode key {key!r} may contain only letters, digits, '_', '-', '.'")
+        if not _valid_key(key):
+            raise StoreError(f"episode key {key!r} may contain only letters, digits, '_', '-', '.' (no '..')")
         meta["features"] = sorted(k[len(FEATURE_PREFIX):] for k in arrays if k.startswith(FEATURE_PREFIX))
         meta_json = json.dumps(meta, sort_keys=True, default=json_default)
         payload = {k: np.asarray(v) for k, v in arrays.items()}
@@ -151,16 +160,94 @@ def json_default(o):
 
 
 # ----------------------------------------------------------------------------- reading
+#
+# The reader trusts only the file system's own facts: an episode's key is its file's stem, the
+# file lies in STORE/episodes/, and every member's uncompressed size (the zip directory's
+# file_size) is checked against a cap before a byte is inflated. Everything the files claim
+# (manifest lines, ``__meta__``) is validated and contradictions are errors naming the file.
+
+# Uncompressed bytes one policy call may take, all arrays of an episode together. The largest
+# per-call record the format has in practice (K=16 sampled chunks of 50×32 float32) is ~100 KB.
+MAX_BYTES_PER_STEP = 1 << 20
+EPISODE_SLACK_BYTES = 1 << 20  # headers, metadata, tiny episodes
+MAX_EPISODE_BYTES = 512 << 20  # whatever an episode claims about its length
+MAX_META_BYTES = 16 << 20
+
+
+def _valid_key(key) -> bool:
+    return isinstance(key, str) and bool(_KEY_RE.match(key)) and not key.startswith(".") and ".." not in key
+
+
+def _episodes_dir(root: Path) -> Path:
+    d = root / EPISODE_DIR
+    if not d.is_dir():
+        raise StoreError(f"{root} is not a rollout store (no '{EPISODE_DIR}/' directory)")
+    return d
+
+
+def _episode_files(root: Path) -> dict[str, Path]:
+    """key -> file of every episode on disk. A name that cannot be a key, or a file (e.g. a symlink)
+    that resolves outside the store, is an error: nothing outside the store is ever opened."""
+    d = _episodes_dir(root)
+    inside = d.resolve()
+    files = {}
+    for p in d.glob("*.npz"):
+        if not _valid_key(p.stem):
+            raise StoreError(f"episode file {p}: its name is not a valid key (letters, digits, '_', '-', '.')")
+        if not p.resolve().is_relative_to(inside):
+            raise StoreError(f"episode file {p} resolves to {p.resolve()}, outside the store; refusing to read it")
+        files[p.stem] = p
+    return files
+
+
+def episode_path(root: str | os.PathLike, key: str) -> Path:
+    """The file of episode ``key`` in store ``root``, checked to lie inside the store."""
+    root = Path(root)
+    if not _valid_key(key):
+        raise StoreError(f"store {root}: episode key {key!r} is not a valid key (no path separators or '..')")
+    d = _episodes_dir(root)
+    p = d / f"{key}.npz"
+    if not p.resolve().is_relative_to(d.resolve()):
+        raise StoreError(f"episode file {p} resolves to {p.resolve()}, outside the store; refusing to read it")
+    return p
+
+
+def _check_record(rec, where: str) -> dict:
+    """A manifest line or a file's ``__meta__``: a JSON object with the fields readers rely on."""
+    if not isinstance(rec, dict):
+        raise StoreError(f"{where}: episode metadata is a JSON {type(rec).__name__}, not an object")
+    for field in ("key", "task_id", "episode_index", "success"):
+        if field not in rec:
+            raise StoreError(f"{where}: episode metadata has no {field!r}")
+    if not _valid_key(rec["key"]):
+        raise StoreError(f"{where}: episode key {rec['key']!r} is not a valid key (no path separators or '..')")
+    for field in ("task_id", "episode_index"):
+        if not isinstance(rec[field], int) or isinstance(rec[field], bool):
+            raise StoreError(f"{where}: {field!r} must be an integer, got {rec[field]!r}")
+    if rec["success"] not in (True, False):  # also 0 / 1 from a foreign writer
+        raise StoreError(f"{where}: 'success' must be true or false, got {rec['success']!r}")
+    if rec.get("schema_version") != SCHEMA_VERSION:
+        raise StoreError(
+            f"{where}: episode {rec['key']} has schema_version {rec.get('schema_version')}; "
+            f"this safe-jax reads {SCHEMA_VERSION}"
+        )
+    features = rec.get("features", [])
+    if not (isinstance(features, list) and all(isinstance(f, str) for f in features)):
+        raise StoreError(f"{where}: 'features' must be a list of names, got {features!r}")
+    n = rec.get("num_steps")
+    if n is not None and (not isinstance(n, int) or isinstance(n, bool) or n < 0):
+        raise StoreError(f"{where}: 'num_steps' must be a non-negative integer, got {n!r}")
+    return rec
 
 
 def read_manifest(root: str | os.PathLike) -> list[dict]:
     """Metadata of every complete episode, one per key (a later line for a key wins).
 
     Episodes whose file exists but whose manifest line was lost (a crash between rename and
-    append) are recovered from the file's own ``__meta__``."""
+    append) are recovered from the file's own ``__meta__``; a line that does not parse (torn by a
+    killed writer) is skipped for the same reason. A line that parses but is malformed is an error."""
     root = Path(root)
-    if not (root / EPISODE_DIR).is_dir():
-        raise StoreError(f"{root} is not a rollout store (no '{EPISODE_DIR}/' directory)")
+    files = _episode_files(root)
     by_key: dict[str, dict] = {}
     manifest = root / MANIFEST
     if manifest.exists():
@@ -170,38 +257,116 @@ def read_manifest(root: str | os.PathLike) -> list[dict]:
             try:
                 rec = json.loads(line)
             except json.JSONDecodeError:
-                continue  # a torn last line from a killed writer; the file scan below recovers it
+                continue  # a torn line from a killed writer; the file scan below recovers it
+            rec = _check_record(rec, f"{manifest} line {lineno}")
             by_key[rec["key"]] = rec
-    files = {p.stem: p for p in (root / EPISODE_DIR).glob("*.npz")}
     for key in list(by_key):
         if key not in files:
             del by_key[key]  # listed but file gone: not complete
     for key, path in files.items():
         if key not in by_key:
             by_key[key] = read_episode(path)[0]
-    for rec in by_key.values():
-        v = rec.get("schema_version")
-        if v != SCHEMA_VERSION:
-            raise StoreError(f"episode {rec.get('key')} has schema_version {v}; this safe-jax reads {SCHEMA_VERSION}")
     return sorted(by_key.values(), key=lambda r: (r["task_id"], r["episode_index"], r["key"]))
 
 
-def read_episode(path: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
-    """(metadata, arrays) of one episode file."""
+def _episode_cap(num_steps: int | None) -> int:
+    if num_steps is None:
+        return MAX_EPISODE_BYTES
+    return min(num_steps * MAX_BYTES_PER_STEP + EPISODE_SLACK_BYTES, MAX_EPISODE_BYTES)
+
+
+def _check_arrays(arrays: Mapping[str, np.ndarray], where: str) -> int:
+    """The per-step layout of the format; returns T."""
+    if "env_step" not in arrays:
+        raise StoreError(f"{where} has no 'env_step' array (one entry per policy call)")
+    if arrays["env_step"].ndim != 1:
+        raise StoreError(f"{where}: 'env_step' must be [T], got shape {arrays['env_step'].shape}")
+    T = arrays["env_step"].shape[0]
+    for name, arr in arrays.items():
+        if arr.dtype.hasobject:
+            raise StoreError(f"{where}: array {name!r} holds Python objects")
+        if arr.ndim == 0 or arr.shape[0] != T:
+            raise StoreError(f"{where}: array {name!r} has shape {arr.shape}; its leading axis must be T={T}")
+        if name.startswith(FEATURE_PREFIX) and arr.ndim != 2:
+            raise StoreError(f"{where}: feature {name!r} must be [T, d], got shape {arr.shape}")
+    return T
+
+
+def read_episode(path: str | os.PathLike, *, num_steps: int | None = None) -> tuple[dict, dict[str, np.ndarray]]:
+    """(metadata, arrays) of one episode file, validated. The key is the file's stem.
+
+    ``num_steps`` (the manifest's, when known) bounds the uncompressed size; otherwise the file's
+    own metadata does, and in any case :data:`MAX_EPISODE_BYTES`. Sizes come from the zip
+    directory, before anything is decompressed."""
+    path = Path(path)
+    key = path.stem
+    where = f"episode file {path}"
     try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
+        z = np.load(path, allow_pickle=False)
     except Exception as e:  # zipfile.BadZipFile, EOFError, ValueError ...
-        raise StoreError(f"episode file {path} is unreadable ({type(e).__name__}: {e})") from e
-    if "__meta__" not in arrays:
-        raise StoreError(f"episode file {path} has no '__meta__' record")
-    meta = json.loads(str(arrays.pop("__meta__")))
+        raise StoreError(f"{where} is unreadable ({type(e).__name__}: {e})") from e
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise StoreError(f"{where} is not an .npz archive")
+    try:
+        with z:
+            sizes = {i.filename.removesuffix(".npy"): i.file_size for i in z.zip.infolist()}
+            if "__meta__" not in sizes:
+                raise StoreError(f"{where} has no '__meta__' record")
+            if sizes["__meta__"] > MAX_META_BYTES:
+                raise StoreError(f"{where}: '__meta__' inflates to {sizes['__meta__']} bytes (cap {MAX_META_BYTES})")
+            raw = z["__meta__"]
+            try:
+                meta = json.loads(str(raw)) if raw.dtype.kind == "U" and raw.ndim == 0 else raw
+            except json.JSONDecodeError as e:
+                raise StoreError(f"{where}: '__meta__' is not valid JSON ({e})") from None
+            if not isinstance(meta, dict):
+                raise StoreError(f"{where}: '__meta__' must hold a JSON object, got {type(meta).__name__}")
+            claimed = meta.get("num_steps") if num_steps is None else num_steps
+            if not isinstance(claimed, int) or isinstance(claimed, bool) or claimed < 0:
+                claimed = None
+            cap = _episode_cap(claimed)
+            total = sum(sizes.values())
+            if total > cap:
+                big = max(sizes, key=sizes.get)
+                raise StoreError(
+                    f"{where} inflates to {total} bytes ({big!r}: {sizes[big]}), over the {cap}-byte cap for an "
+                    f"episode of {claimed if claimed is not None else 'unknown'} steps; refusing to decompress it"
+                )
+            arrays = {k: z[k] for k in z.files if k != "__meta__"}
+    except StoreError:
+        raise
+    except Exception as e:
+        raise StoreError(f"{where} is unreadable ({type(e).__name__}: {e})") from e
+    steps = _check_arrays(arrays, where)
+    if claimed is not None and steps != claimed:
+        raise StoreError(f"{where}: its metadata says {claimed} steps, but 'env_step' has {steps}")
+    if meta.setdefault("key", key) != key:
+        raise StoreError(f"{where}: its '__meta__' names key {meta['key']!r}, but the file's name says {key!r}")
     # Fill what a foreign writer (numpy + json only) may have left out; the arrays are the truth.
-    meta.setdefault("key", Path(path).stem)
     meta.setdefault("features", sorted(k[len(FEATURE_PREFIX):] for k in arrays if k.startswith(FEATURE_PREFIX)))
-    if "env_step" in arrays:
-        meta.setdefault("num_steps", int(arrays["env_step"].shape[0]))
-    return meta, arrays
+    meta.setdefault("num_steps", steps)
+    return _check_record(meta, where), arrays
+
+
+def _read_listed(root: Path, rec: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """Arrays of a manifest record's episode, checked against what the record claims."""
+    path = episode_path(root, rec["key"])
+    meta, arrays = read_episode(path, num_steps=rec.get("num_steps"))
+    if meta["key"] != rec["key"]:  # unreachable via read_manifest; kept for hand-built records
+        raise StoreError(f"episode file {path}: names key {meta['key']!r}, the manifest {rec['key']!r}")
+    for f in rec.get("features", []):
+        if FEATURE_PREFIX + f not in arrays:
+            raise StoreError(f"episode file {path} has no feature {f!r}, though the manifest lists it")
+    return arrays
+
+
+# Shapes (jaxtyping; n rollouts, t steps, d feature dim). Named: ruff reads a string inside an
+# annotation as a forward reference (F722).
+Features = Float[np.ndarray, "n t d"]
+StepMask = Bool[np.ndarray, "n t"]
+PerRollout = Int[np.ndarray, " n"]
+EnvSteps = Int[np.ndarray, "n t"]
+RowIndex = Int[np.ndarray, " k"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,14 +375,14 @@ class RolloutBatch:
 
     ``labels`` follow the detector convention: 1 = failure, 0 = success."""
 
-    features: np.ndarray  # [N, T_max, D] float32, zero past each length
-    mask: np.ndarray  # [N, T_max] bool
-    lengths: np.ndarray  # [N] int32
-    labels: np.ndarray  # [N] int32
-    task_ids: np.ndarray  # [N] int32
+    features: Features  # float32, zero past each length
+    mask: StepMask
+    lengths: PerRollout  # int32
+    labels: PerRollout  # int32
+    task_ids: PerRollout  # int32
     feature_name: str
     keys: tuple[str, ...] = ()
-    env_steps: np.ndarray | None = None  # [N, T_max] int32
+    env_steps: EnvSteps | None = None  # int32
     meta: tuple[dict, ...] = ()
     extras: Mapping[str, np.ndarray] = dataclasses.field(default_factory=dict)  # padded [N, T_max, ...]
 
@@ -229,7 +394,7 @@ class RolloutBatch:
     def dim(self) -> int:
         return int(self.features.shape[-1])
 
-    def subset(self, idx: np.ndarray | Sequence[int]) -> "RolloutBatch":
+    def subset(self, idx: RowIndex | Sequence[int]) -> RolloutBatch:
         """Rows ``idx`` (trailing padding beyond the subset's longest rollout is kept: shapes stay static)."""
         idx = np.asarray(idx, dtype=np.int64)
         return dataclasses.replace(
@@ -307,7 +472,7 @@ def load_rollouts(
     feats, steps, extra_seqs = [], [], {k: [] for k in extras}
     root = Path(root)
     for r in recs:
-        _, arrays = read_episode(root / EPISODE_DIR / f"{r['key']}.npz")
+        arrays = _read_listed(root, r)
         x = np.asarray(arrays[FEATURE_PREFIX + feature], dtype=np.float32)
         if not np.isfinite(x).all():
             bad = np.argwhere(~np.isfinite(x))[0]
@@ -341,16 +506,34 @@ def load_rollouts(
     )
 
 
+def _same_episode(a: tuple[dict, dict], b: tuple[dict, dict]) -> bool:
+    """Same metadata (as the writer records it) and bit-identical arrays."""
+    (ma, xa), (mb, xb) = a, b
+    return ma == mb and xa.keys() == xb.keys() and all(
+        xa[k].dtype == xb[k].dtype and np.array_equal(xa[k], xb[k]) for k in xa
+    )
+
+
+def _as_written(meta: dict, arrays: dict) -> dict:
+    """The metadata ``RolloutWriter.write_episode`` would record for these arrays."""
+    m = json.loads(json.dumps(meta, default=json_default))
+    m.update(schema_version=SCHEMA_VERSION, success=bool(m["success"]), num_steps=int(arrays["env_step"].shape[0]),
+             features=sorted(k[len(FEATURE_PREFIX):] for k in arrays if k.startswith(FEATURE_PREFIX)))
+    return m
+
+
 def merge_stores(
     sources: Sequence[str | os.PathLike], dest: str | os.PathLike, *, features: Sequence[str] | None = None
 ) -> int:
-    """Copy the episodes of several stores into ``dest``. A key present in two sources (or
-    already in ``dest``) is an error: shards must be disjoint. ``features`` keeps only those
-    features (every other per-step array is kept), e.g. to ship a small store. Returns the
-    episodes copied."""
+    """Copy the episodes of several stores into ``dest``. A key present in two sources is an error
+    (shards must be disjoint), as is a key ``dest`` already holds with *different* content; an
+    episode ``dest`` already holds identically is skipped, so a merge that failed part-way (a corrupt
+    source file) is resumed by running it again. ``features`` keeps only those features (every other
+    per-step array is kept), e.g. to ship a small store. Returns the episodes copied by this call."""
     keep = None if features is None else {FEATURE_PREFIX + f for f in features}
-    dest_w = RolloutWriter(dest)
-    seen = {k: Path(dest) for k in dest_w.done_keys()}
+    dest_w = RolloutWriter(dest)  # sweeps the temp files of a killed earlier merge
+    in_dest = dest_w.done_keys()
+    seen: dict[str, Path] = {}
     plan = []
     for src in sources:
         for rec in read_manifest(src):
@@ -358,12 +541,25 @@ def merge_stores(
             if k in seen:
                 raise StoreError(f"duplicate episode {k}: in {seen[k]} and {src}")
             seen[k] = Path(src)
-            plan.append((Path(src), k))
-    for src, k in plan:
-        meta, arrays = read_episode(src / EPISODE_DIR / f"{k}.npz")
+            plan.append((Path(src), rec))
+
+    def copy_of(src: Path, rec: dict) -> tuple[dict, dict]:
+        meta, arrays = read_episode(episode_path(src, rec["key"]), num_steps=rec.get("num_steps"))
         if keep is not None:
             if missing := sorted(keep - set(arrays)):
-                raise StoreError(f"episode {k} of {src} has no {missing}; it has {sorted(arrays)}")
+                raise StoreError(f"episode {rec['key']} of {src} has no {missing}; it has {sorted(arrays)}")
             arrays = {n: a for n, a in arrays.items() if not n.startswith(FEATURE_PREFIX) or n in keep}
-        dest_w.write_episode(meta, arrays)
-    return len(plan)
+        return meta, arrays
+
+    # Conflicts with what dest holds are found before anything is copied.
+    todo = []
+    for src, rec in plan:
+        if rec["key"] not in in_dest:
+            todo.append((src, rec))
+            continue
+        meta, arrays = copy_of(src, rec)
+        if not _same_episode((_as_written(meta, arrays), arrays), read_episode(episode_path(dest, rec["key"]))):
+            raise StoreError(f"duplicate episode {rec['key']}: {dest} already holds a different one than {src}")
+    for src, rec in todo:
+        dest_w.write_episode(*copy_of(src, rec))
+    return len(todo)
