@@ -29,6 +29,7 @@ import numpy as np
 from libero_runner import suites
 from libero_runner.policies import PolicySpec, PolicyUnreachable, make_policy
 from libero_runner.rollout import EpisodeResult, Protocol, run_episode
+from safe_jax import wire
 from safe_jax.store import RolloutWriter, StoreError, episode_key, read_manifest
 from safe_jax.errors import SafeJaxError
 
@@ -213,8 +214,8 @@ def _episode_meta(args: CollectArgs, item: WorkItem, result: EpisodeResult, poli
         num_steps_wait=args.num_steps_wait,
         replan_steps=args.replan_steps,
         policy=args.policy.describe(),
-        server_detector=server_meta.get("safe/detector"),
-        server_features=server_meta.get("safe/features"),
+        server_detector=server_meta.get(wire.META_DETECTOR),
+        server_features=server_meta.get(wire.META_FEATURES),
         collector_version=COLLECTOR_VERSION,
         sim=args.sim,
         host=platform.node(),
@@ -261,7 +262,7 @@ class EpisodeRunner:
         self.args = args
         self._env_factory = env_factory or (lambda task: make_env(args, task))
         self.policy = policy if policy is not None else make_policy(args.policy)
-        announced = (getattr(self.policy, "metadata", None) or {}).get("safe/features") or ()
+        announced = (getattr(self.policy, "metadata", None) or {}).get(wire.META_FEATURES) or ()
         self.protocol = Protocol(
             max_steps=max_steps_for(args),
             num_steps_wait=args.num_steps_wait,

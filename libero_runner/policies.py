@@ -18,6 +18,8 @@ from typing import Annotated, Any, Protocol
 
 import numpy as np
 import tyro
+
+from safe_jax import wire
 from safe_jax.errors import SafeJaxError
 
 
@@ -235,7 +237,7 @@ class RandomPolicy:
 
     def infer(self, obs: dict) -> dict:
         self.calls += 1
-        episode = str(obs.get("safe/episode_id", "")).split("#")[0]
+        episode = str(obs.get(wire.EPISODE_ID, "")).split("#")[0]
         if episode != self._episode:
             self._episode = episode
             self._rng = np.random.default_rng(_stable_seed(episode))
@@ -247,10 +249,10 @@ class RandomPolicy:
             actions = self._rng.uniform(-self.scale, self.scale, (H, a)).astype(np.float32)
             actions[:, -1] = np.where(self._rng.random(H) < 0.5, -1.0, 1.0)
         reply: dict[str, Any] = {"actions": actions}
-        if obs.get("safe/return_features"):
+        if obs.get(wire.RETURN_FEATURES):
             state = np.asarray(obs["observation/state"], np.float32)
             img = np.asarray(obs["observation/image"], np.float32) / 255.0
             wrist = np.asarray(obs["observation/wrist_image"], np.float32) / 255.0
             stats = np.array([img.mean(), img.std(), wrist.mean(), wrist.std()], np.float32)
-            reply[f"safe/feature/{self.FEATURE}"] = np.concatenate([state, stats])
+            reply[wire.feature_key(self.FEATURE)] = np.concatenate([state, stats])
         return reply

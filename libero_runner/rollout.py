@@ -20,17 +20,8 @@ import numpy as np
 from libero_runner.env import DUMMY_ACTION
 from libero_runner.observation import camera_image, policy_request
 from libero_runner.policies import Policy, PolicyError, PolicyUnreachable
-
-# wire contract: reply key prefix -> episode array prefix
-_REPLY_TO_ARRAY = (
-    ("safe/feature/", "feature/"),
-    ("safe/token/", "token/"),
-    ("safe/samples/actions", "samples/actions"),
-    ("safe/score", "monitor/score"),
-    ("safe/threshold", "monitor/threshold"),
-    ("safe/flag", "monitor/flag"),
-    ("safe/step", "monitor/step"),
-)
+from safe_jax import wire
+from safe_jax.store import FEATURE_PREFIX
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,12 +43,12 @@ class EpisodeResult:
 
 
 def _reply_arrays(reply: dict) -> dict[str, np.ndarray]:
+    """The reply's per-call arrays under their episode names (the wire protocol's ``store`` column)."""
     out = {}
     for key, value in reply.items():
-        for src, dst in _REPLY_TO_ARRAY:
-            if key == src or (src.endswith("/") and key.startswith(src)):
-                out[dst + key[len(src):] if src.endswith("/") else dst] = np.asarray(value)
-                break
+        name = wire.store_key(key)
+        if name is not None:
+            out[name] = np.asarray(value)
     return out
 
 
@@ -74,8 +65,8 @@ def _stack_steps(steps: list[dict[str, np.ndarray]], n: int) -> tuple[dict[str, 
         dtype = np.result_type(*present)
         if len(present) < n:
             problems.append(f"{k} missing at {n - len(present)} of {n} calls")
-            fill = np.nan if np.issubdtype(dtype, np.floating) else (False if dtype == bool else -1)
-            if not np.issubdtype(dtype, np.floating) and dtype != bool:
+            fill = np.nan if np.issubdtype(dtype, np.floating) else (False if dtype == np.bool_ else -1)
+            if not np.issubdtype(dtype, np.floating) and dtype != np.bool_:
                 dtype = np.result_type(dtype, np.int64)
             out[k] = np.stack([s[k] if k in s else np.full(shape, fill, dtype) for s in steps]).astype(dtype)
         else:
@@ -124,9 +115,9 @@ def run_episode(
             if not plan:
                 stage = "observation"
                 request = policy_request(obs, prompt, p.resize)
-                request["safe/episode_id"] = episode_id
-                request["safe/reset"] = not calls
-                request["safe/return_features"] = p.return_features
+                request[wire.EPISODE_ID] = episode_id
+                request[wire.RESET] = not calls
+                request[wire.RETURN_FEATURES] = p.return_features
                 if video:
                     frames.append(frame(obs))
                 stage = "policy"
@@ -137,9 +128,9 @@ def run_episode(
                 if actions is None or actions.ndim != 2 or actions.shape[0] < 1:
                     raise PolicyError(
                         f"reply has no usable 'actions' [H, a] (got {None if actions is None else actions.shape}); "
-                        f"safe/error={reply.get('safe/error', '')!r}"
+                        f"{wire.ERROR}={reply.get(wire.ERROR, '')!r}"
                     )
-                err = reply.get("safe/error")
+                err = reply.get(wire.ERROR)
                 if err is not None and str(err):
                     meta["server_errors"].append({"env_step": t, "error": str(err)})
                 rec = _reply_arrays(reply)
@@ -173,8 +164,8 @@ def run_episode(
         arrays["actions"] = np.zeros((0, 0, 0), np.float32)
     arrays["env_step"] = np.asarray(env_steps, np.int32)
     if p.return_features and n:  # (absent from only some replies is caught by _stack_steps)
-        problems += [f"feature/{f} announced by the server but absent from every reply"
-                     for f in p.expected_features if f"feature/{f}" not in arrays]
+        problems += [f"{FEATURE_PREFIX}{f} announced by the server but absent from every reply"
+                     for f in p.expected_features if FEATURE_PREFIX + f not in arrays]
     if problems and meta["error"] is None:
         # e.g. the server dropped the features on an error reply: not a clean labelled rollout
         meta["error"] = "incomplete reply arrays: " + "; ".join(problems)

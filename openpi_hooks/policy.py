@@ -7,7 +7,7 @@ aggregation, the detector's streaming step and the comparison with the CP band.
 openpi's input and output transforms are kept (``LiberoOutputs`` keeps only ``actions``, so the
 ``safe/*`` keys are added after them). Monitor state lives in a :class:`Session` — one per client
 connection (the server makes them), keyed inside it by ``safe/episode_id``: a new id, or
-``safe/reset``, starts a fresh detector carry. See the wire contract in the README for the keys.
+``safe/reset``, starts a fresh detector carry. The keys and their meaning: :mod:`safe_jax.wire`.
 
 Fail-safe: if the detector cannot run — a non-finite feature at this call, or a detector whose
 feature / dimension this model cannot produce — the reply still has the actions, ``safe/error``
@@ -27,19 +27,17 @@ import flax.nnx as nnx
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from openpi.models import model as _model
 from openpi.policies import policy as _policy
+
 from openpi_hooks import features as hook_features
-from openpi_hooks import guards, jax_cache
-from openpi_hooks import pi0_fast_features
+from openpi_hooks import guards, jax_cache, pi0_fast_features
+from safe_jax import wire
 from safe_jax.errors import SafeJaxError
 
 logger = logging.getLogger(__name__)
 
 OnError = Literal["flag", "ignore"]
-SAFE_PREFIX = "safe/"
-REQUEST_KEYS = ("safe/episode_id", "safe/reset", "safe/return_features")
 
 
 class ObservationError(SafeJaxError, ValueError):
@@ -115,8 +113,9 @@ class MonitoredPolicy(_policy.BasePolicy):
         if dim != monitor.feature_dim:
             return f"detector expects {monitor.feature_name!r} of dim {monitor.feature_dim}, this model's is {dim}"
         try:
-            jax.eval_shape(monitor.step, monitor.params, monitor.init_state(), jax.ShapeDtypeStruct((dim,), jnp.float32))
-        except Exception as e:  # noqa: BLE001 - any failure means the detector cannot run; say why
+            feature = jax.ShapeDtypeStruct((dim,), jnp.float32)
+            jax.eval_shape(monitor.step, monitor.params, monitor.init_state(), feature)
+        except Exception as e:
             return f"detector step fails on a [{dim}] feature: {type(e).__name__}: {e}"
         return ""
 
@@ -145,13 +144,13 @@ class MonitoredPolicy(_policy.BasePolicy):
     def metadata(self) -> dict[str, Any]:
         return {
             **self._policy.metadata,
-            "safe/detector": self.monitor.metadata() if self.monitor is not None else None,
-            "safe/detector_error": self.monitor_error,
-            "safe/features": list(self.feature_set.names),
-            "safe/feature_dims": self.feature_set.dims(),
-            "safe/on_monitor_error": self.on_monitor_error,
-            "safe/num_samples": self.num_samples,
-            "safe/model": self.kind,
+            wire.META_DETECTOR: self.monitor.metadata() if self.monitor is not None else None,
+            wire.META_DETECTOR_ERROR: self.monitor_error,
+            wire.META_FEATURES: list(self.feature_set.names),
+            wire.META_FEATURE_DIMS: self.feature_set.dims(),
+            wire.META_ON_MONITOR_ERROR: self.on_monitor_error,
+            wire.META_NUM_SAMPLES: self.num_samples,
+            wire.META_MODEL: self.kind,
         }
 
     def new_session(self) -> Session:
@@ -162,7 +161,9 @@ class MonitoredPolicy(_policy.BasePolicy):
     def _fused_step(self, model_state, rng, observation, mon_params, mon_state, noise=None):
         model = nnx.merge(self._graphdef, model_state)
         sample_kwargs = self._sample_kwargs if noise is None else {**self._sample_kwargs, "noise": noise}
-        actions, raw = hook_features.sample_with_features(self.kind, model, rng, observation, sample_kwargs, **self._fast_kwargs)
+        actions, raw = hook_features.sample_with_features(
+            self.kind, model, rng, observation, sample_kwargs, **self._fast_kwargs
+        )
         feats = hook_features.aggregate(self.feature_set, raw)
         out = {"actions": actions, "features": {k: v[0] for k, v in feats.items()}}
         if self.kind == "pi0_fast":
@@ -179,7 +180,7 @@ class MonitoredPolicy(_policy.BasePolicy):
             new_state = jax.tree.map(lambda n, o: jnp.where(finite, n, o), new_state, mon_state)
             m = dict(m)
             m["score"] = jnp.where(finite, m["score"], jnp.nan)
-            m["flag"] = jnp.where(finite, m["flag"], self._on_error_flag)
+            m["flag"] = jnp.where(finite & m["valid"], m["flag"], self._on_error_flag)
             m["finite"] = finite
             out["monitor"] = m
             return out, new_state
@@ -191,8 +192,8 @@ class MonitoredPolicy(_policy.BasePolicy):
         session = self._default_session if session is None else session
         if not isinstance(obs, dict):
             raise ObservationError(f"observation must be a dict, got {type(obs).__name__}")
-        request = {k: obs[k] for k in REQUEST_KEYS if k in obs}
-        obs = {k: v for k, v in obs.items() if not k.startswith(SAFE_PREFIX)}
+        request = {k: obs[k] for k in wire.REQUEST_KEYS if k in obs}
+        obs = {k: v for k, v in obs.items() if not wire.is_safe_key(k)}
         inputs = self._transform_inputs(obs)
         self._check_signature(inputs)
         self._rng, sample_rng = jax.random.split(self._rng)
@@ -240,7 +241,9 @@ class MonitoredPolicy(_policy.BasePolicy):
         except KeyError as e:
             raise ObservationError(f"malformed observation: missing key {e} (got keys {sorted(obs)})") from None
         except (ValueError, TypeError, IndexError, AttributeError) as e:
-            raise ObservationError(f"malformed observation: the input transforms failed: {type(e).__name__}: {e}") from None
+            raise ObservationError(
+                f"malformed observation: the input transforms failed: {type(e).__name__}: {e}"
+            ) from None
         try:
             return jax.tree.map(lambda x: jnp.asarray(x)[np.newaxis, ...], inputs)
         except (TypeError, ValueError) as e:
@@ -259,17 +262,21 @@ class MonitoredPolicy(_policy.BasePolicy):
             return
         if flat.keys() != self._signature.keys():
             raise ObservationError(
-                f"malformed observation: after the input transforms it has keys {sorted(flat)}, expected {sorted(self._signature)}"
+                f"malformed observation: after the input transforms it has keys {sorted(flat)}, "
+                f"expected {sorted(self._signature)}"
             )
         for k, (shape, dtype) in flat.items():
             want = self._signature[k]
             if (shape, dtype) != want:
-                raise ObservationError(f"malformed observation: {k!r} has shape {shape} dtype {dtype}, expected shape {want[0]} dtype {want[1]}")
+                raise ObservationError(
+                    f"malformed observation: {k!r} has shape {shape} dtype {dtype}, "
+                    f"expected shape {want[0]} dtype {want[1]}"
+                )
 
     def _maybe_reset(self, session: Session, request: dict) -> None:
-        episode_id = request.get("safe/episode_id")
+        episode_id = request.get(wire.EPISODE_ID)
         episode_id = None if episode_id is None else str(episode_id)
-        reset = bool(np.asarray(request.get("safe/reset", False)))
+        reset = bool(np.asarray(request.get(wire.RESET, False)))
         if session.state is None or reset or (episode_id is not None and episode_id != session.episode_id):
             session.state = self.monitor.init_state()
             session.calls = 0
@@ -284,33 +291,35 @@ class MonitoredPolicy(_policy.BasePolicy):
                 error = "" if bool(m["finite"]) else (
                     f"feature {self.monitor.feature_name!r} is not finite at this call; detector step skipped"
                 )
+                if not error and not bool(m["valid"]):
+                    error = "detector score or threshold is NaN/inf at this call (damaged detector?); step skipped"
                 keys.update({
-                    "safe/score": np.float32(m["score"]),
-                    "safe/threshold": np.float32(m["threshold"]),
-                    "safe/flag": np.bool_(m["flag"]),
-                    "safe/step": np.int32(m["step"]),
-                    "safe/error": error,
+                    wire.SCORE: np.float32(m["score"]),
+                    wire.THRESHOLD: np.float32(m["threshold"]),
+                    wire.FLAG: np.bool_(m["flag"]),
+                    wire.STEP: np.int32(m["step"]),
+                    wire.ERROR: error,
                 })
             else:
                 keys.update({
-                    "safe/score": np.float32(np.nan),
-                    "safe/threshold": np.float32(np.nan),
-                    "safe/flag": np.bool_(self._on_error_flag),
-                    "safe/step": np.int32(-1),
-                    "safe/error": self.monitor_error,
+                    wire.SCORE: np.float32(np.nan),
+                    wire.THRESHOLD: np.float32(np.nan),
+                    wire.FLAG: np.bool_(self._on_error_flag),
+                    wire.STEP: np.int32(-1),
+                    wire.ERROR: self.monitor_error,
                 })
-        if bool(np.asarray(request.get("safe/return_features", False))):
+        if bool(np.asarray(request.get(wire.RETURN_FEATURES, False))):
             for name, v in out["features"].items():
-                keys[f"safe/feature/{name}"] = np.asarray(v, np.float32)
+                keys[wire.feature_key(name)] = np.asarray(v, np.float32)
             if "token" in out:
-                keys["safe/token/logprob"] = np.asarray(out["token"]["logprob"], np.float32)
-                keys["safe/token/entropy"] = np.asarray(out["token"]["entropy"], np.float32)
-                keys["safe/token/mask"] = np.asarray(out["token"]["mask"], bool)
+                keys[wire.TOKEN_LOGPROB] = np.asarray(out["token"]["logprob"], np.float32)
+                keys[wire.TOKEN_ENTROPY] = np.asarray(out["token"]["entropy"], np.float32)
+                keys[wire.TOKEN_MASK] = np.asarray(out["token"]["mask"], bool)
             if "samples" in out:
                 state = np.asarray(inputs["state"][0])
                 samples = [self._policy._output_transform({"state": state, "actions": np.asarray(a)})["actions"]
                            for a in out["samples"]]
-                keys["safe/samples/actions"] = np.stack(samples).astype(np.float32)
+                keys[wire.SAMPLES_ACTIONS] = np.stack(samples).astype(np.float32)
         return keys
 
 

@@ -21,19 +21,21 @@ import threading
 import time
 import traceback
 
+from openpi.serving import websocket_policy_server as _openpi_server
+from openpi_client import msgpack_numpy
 import websockets
 import websockets.asyncio.server as _server
 import websockets.frames
-from openpi_client import msgpack_numpy
 
-from openpi.serving import websocket_policy_server as _openpi_server
 from openpi_hooks.policy import MonitoredPolicy, ObservationError
 
 logger = logging.getLogger(__name__)
 
 
 class MonitoredPolicyServer(_openpi_server.WebsocketPolicyServer):
-    def __init__(self, policy: MonitoredPolicy, host: str = "0.0.0.0", port: int | None = None, metadata: dict | None = None):
+    def __init__(
+        self, policy: MonitoredPolicy, host: str = "0.0.0.0", port: int | None = None, metadata: dict | None = None
+    ):
         super().__init__(policy, host=host, port=port, metadata={**policy.metadata, **(metadata or {})})
         self.ready = threading.Event()
         self.port: int | None = port
