@@ -5,6 +5,12 @@
 Measures env creation, reset (+ set_init_state), one step with and without the two cameras, and
 one whole episode (openpi's protocol, a cheap random policy) rendered every step vs only at the
 policy's query steps. Writes ``collection.json`` and ``collection.md`` with the machine description.
+
+    python -m benchmarks.collection --throughput --out docs/benchmarks
+
+``--throughput`` instead collects the same small set of episodes with the local collector (1 and 2
+processes) and ``--backend ray`` (1 and 2 workers) and writes episodes/hour for each, plus the
+per-episode costs a cluster's throughput follows from, to ``collection_throughput.{json,md}``.
 """
 
 from __future__ import annotations
@@ -12,9 +18,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from pathlib import Path
 import statistics
 import time
-from pathlib import Path
 
 import tyro
 
@@ -32,6 +38,14 @@ class Args:
     step_samples: int = 20
     """Steps timed for each of the with/without-rendering step costs."""
     resets: int = 2
+    throughput: bool = False
+    """Measure episodes/hour, local collector vs Ray workers, instead of the per-step costs."""
+    throughput_episodes: int = 6
+    """Episodes of --task per configuration (each from its own init state)."""
+    throughput_max_steps: int = 40
+    """Policy steps per throughput episode (short, so the four configurations take minutes)."""
+    infer_s: float = 0.1
+    """Assumed policy-server latency per call for the cluster projection (π0 on one GPU; not measured here)."""
 
 
 def machine() -> dict:
@@ -66,7 +80,7 @@ def run(args: Args) -> dict:
         reset_s = [timed(lambda: env.reset(args.init_state))[0] for _ in range(args.resets)]
         step = {}
         for render in (False, True):
-            ts = [timed(lambda: env.step(DUMMY_ACTION, render=render))[0] for _ in range(args.step_samples)]
+            ts = [timed(lambda r=render: env.step(DUMMY_ACTION, render=r))[0] for _ in range(args.step_samples)]
             step[render] = statistics.median(ts)
         protocol = Protocol(max_steps=args.max_steps)
         episodes = {}
@@ -74,8 +88,9 @@ def run(args: Args) -> dict:
             env.render_every_step = every
             before = env.render_count
             wall, res = timed(
-                lambda: run_episode(env, RandomPolicy(), prompt=task.instruction, init_state_index=args.init_state,
-                                    protocol=protocol, episode_id=f"bench-{mode}")
+                lambda m=mode: run_episode(env, RandomPolicy(), prompt=task.instruction,
+                                           init_state_index=args.init_state, protocol=protocol,
+                                           episode_id=f"bench-{m}")
             )
             if res.meta["error"]:
                 raise RuntimeError(f"benchmark episode failed: {res.meta['error']}")
@@ -125,14 +140,168 @@ def markdown(r: dict) -> str:
     ]
     for mode, v in e.items():
         lines.append(
-            f"| {mode} | {v['wall_s']} s | {v['env_steps']} | {v['policy_calls']} | {v['camera_renders']} | {v['env_steps_per_s']} |"
+            f"| {mode} | {v['wall_s']} s | {v['env_steps']} | {v['policy_calls']} | {v['camera_renders']} | "
+            f"{v['env_steps_per_s']} |"
         )
-    lines += ["", f"Episode speed-up from rendering only at query steps: **{r['episode_speedup']}x** (reset included).", ""]
+    lines += ["", f"Episode speed-up from rendering only at query steps: **{r['episode_speedup']}x** (reset included).",
+              ""]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- throughput: local vs Ray
+
+THROUGHPUT_CONFIGS = (("local", 1), ("local", 2), ("ray", 1), ("ray", 2))
+
+
+def _time_driver_write(store_dir: Path, reps: int = 10) -> tuple[float, int]:
+    """Seconds the driver spends writing one episode (the only serial part of a Ray collection), and
+    that episode's number of policy calls (the file grows with it)."""
+    import tempfile
+
+    from safe_jax.store import RolloutWriter, read_episode, read_manifest
+
+    rec = read_manifest(store_dir)[0]
+    meta, arrays = read_episode(store_dir / "episodes" / f"{rec['key']}.npz")
+    with tempfile.TemporaryDirectory() as tmp:
+        ts = []
+        for i in range(reps):
+            w = RolloutWriter(Path(tmp) / str(i))
+            ts.append(timed(lambda w=w: w.write_episode(meta, arrays))[0])
+    return statistics.median(ts), int(arrays["env_step"].shape[0])
+
+
+def throughput(args: Args) -> dict:
+    import tempfile
+
+    import ray
+
+    from libero_runner.collect import CollectArgs, collect
+    from libero_runner.policies import PolicySpec
+    from safe_jax.store import read_manifest
+
+    info = machine()
+    rows = []
+    ray_init_s, _ = timed(lambda: ray.init(include_dashboard=False, logging_level="WARNING"))
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            for backend, workers in THROUGHPUT_CONFIGS:
+                out = Path(tmp) / f"{backend}{workers}"
+                cargs = CollectArgs(out=out, suite=args.suite, tasks=str(args.task), policy=PolicySpec(url="random"),
+                                    episodes_per_task=args.throughput_episodes, max_steps=args.throughput_max_steps,
+                                    backend=backend, workers=workers, quiet=True)
+                load = os.getloadavg()[0]
+                wall, s = timed(lambda cargs=cargs: collect(cargs))
+                if s.errors or s.written != args.throughput_episodes:
+                    raise RuntimeError(f"{backend} x{workers}: {s.written} written, {s.errors} errors")
+                recs = read_manifest(out)
+                rows.append({
+                    "backend": backend,
+                    "workers": workers,
+                    "episodes": s.written,
+                    "wall_s": round(wall, 2),
+                    "episodes_per_hour": round(3600 * s.written / wall, 1),
+                    "episode_s_mean": round(statistics.mean(r["duration_s"] for r in recs), 2),
+                    "load_avg_1m_before": round(load, 2),
+                })
+                if backend == "ray" and workers == 1:
+                    write_s, write_calls = _time_driver_write(out)
+    finally:
+        ray.shutdown()
+    full = None  # the full-length episode cost measured by the default mode, if it was run into --out
+    cost_file = args.out / "collection.json"
+    if cost_file.exists():
+        e = json.loads(cost_file.read_text())["episodes"]["render_query_steps"]
+        full = {"wall_s": e["wall_s"], "policy_calls": e["policy_calls"]}
+    return {
+        "machine": info,
+        "args": {k: str(v) for k, v in dataclasses.asdict(args).items()},
+        "ray_init_s": round(ray_init_s, 2),
+        "driver_write_s": round(write_s, 4),
+        "driver_write_policy_calls": write_calls,
+        "rows": rows,
+        "full_episode": full,
+        "projection": projection(full, write_s, args.infer_s) if full else None,
+    }
+
+
+def projection(full: dict, write_s: float, infer_s: float, cores_per_machine: int = 16) -> dict:
+    """Episodes/hour on N machines from per-episode costs: each worker (one core) needs sim + policy
+    time per episode; one policy server answers one call at a time; the driver writes serially."""
+    calls, sim_s = full["policy_calls"], full["wall_s"]
+    per_worker = 3600 / (sim_s + calls * infer_s)
+    per_server = 3600 / (calls * infer_s)
+    driver = 3600 / write_s  # (an underestimate of the cost for longer episodes than the one timed)
+    table = []
+    for n in (1, 4, 16, 64):
+        workers = n * cores_per_machine
+        servers = n  # one GPU policy server per machine
+        eph = min(workers * per_worker, servers * per_server, driver)
+        table.append({"machines": n, "workers": workers, "servers": servers, "episodes_per_hour": round(eph)})
+    return {"cores_per_machine": cores_per_machine, "infer_s": infer_s, "per_worker_eph": round(per_worker, 1),
+            "per_server_eph": round(per_server, 1), "driver_eph": round(driver), "table": table}
+
+
+def throughput_markdown(r: dict) -> str:
+    m = r["machine"]
+    eph = {(row["backend"], row["workers"]): row["episodes_per_hour"] for row in r["rows"]}
+    ray1, ray2 = eph[("ray", 1)], eph[("ray", 2)]
+    lines = [
+        "# Collection throughput: local collector vs Ray workers (real LIBERO simulator, CPU rendering)",
+        "",
+        f"Machine: {m['cpu_model']}, {m['cores']} cores (affinity {m['affinity_cores']}), shared with other jobs; "
+        f"Python {m['python']}, MuJoCo {m.get('mujoco')}, MUJOCO_GL={m['mujoco_gl']}.",
+        f"Setting: {r['args']['suite']} task {r['args']['task']}, {r['args']['throughput_episodes']} episodes per "
+        f"configuration, max_steps {r['args']['throughput_max_steps']}, in-process random policy, rendering at "
+        "query steps only. Wall time includes each worker's env creation; Ray's own start-up "
+        f"(`ray.init`, {r['ray_init_s']} s) is outside it.",
+        "",
+        "| backend | workers | episodes | wall | episodes/hour | mean episode | load before |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in r["rows"]:
+        lines.append(f"| {row['backend']} | {row['workers']} | {row['episodes']} | {row['wall_s']} s | "
+                     f"{row['episodes_per_hour']} | {row['episode_s_mean']} s | {row['load_avg_1m_before']} |")
+    lines += [
+        "",
+        f"Two cores bound these numbers: two simulators, the driver and other users' jobs share them (Ray with 2 "
+        f"workers / 1 worker: {ray2 / ray1:.2f}x). The driver writes one episode in "
+        f"{1000 * r['driver_write_s']:.1f} ms (median, a {r['driver_write_policy_calls']}-call episode), "
+        "its only serial work.",
+        "",
+    ]
+    p, full = r["projection"], r["full_episode"]
+    if p:
+        lines += [
+            "## Expected scaling on N machines",
+            "",
+            f"From the per-episode costs: a full-length libero_10 episode takes {full['wall_s']} s of simulation on "
+            f"one core with {full['policy_calls']} policy calls (`collection.md`); at an assumed {p['infer_s']} s per "
+            "call (π0 on one GPU, not measured here) a worker finishes "
+            f"3600 / ({full['wall_s']} + {full['policy_calls']} × {p['infer_s']}) = {p['per_worker_eph']} episodes/h; "
+            f"one policy server answering one call at a time caps at {p['per_server_eph']} episodes/h "
+            f"(so it feeds ≈ {p['per_server_eph'] / p['per_worker_eph']:.1f} workers); the driver's writes cap at "
+            f"{p['driver_eph']} episodes/h (from the short episode's write; a full one's file is larger). Assuming "
+            f"{p['cores_per_machine']} worker cores and one GPU server per machine:",
+            "",
+            "| machines | workers | servers | episodes/hour (min of the three caps) |",
+            "|---|---|---|---|",
+        ]
+        lines += [f"| {t['machines']} | {t['workers']} | {t['servers']} | {t['episodes_per_hour']} |"
+                  for t in p["table"]]
+        lines += ["", "The policy servers are the bound; more servers per machine (or batched inference) lift it.", ""]
     return "\n".join(lines)
 
 
 def main(argv=None) -> None:
     args = tyro.cli(Args, args=argv)
+    if args.throughput:
+        r = throughput(args)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "collection_throughput.json").write_text(json.dumps(r, indent=2))
+        md = throughput_markdown(r)
+        (args.out / "collection_throughput.md").write_text(md)
+        print(md)
+        return
     r = run(args)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "collection.json").write_text(json.dumps(r, indent=2))

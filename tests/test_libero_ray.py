@@ -298,3 +298,14 @@ def test_ray_store_equals_the_local_collectors_on_libero(tmp_path, ray_cluster):
     assert_same_store(tmp_path / "ray", tmp_path / "local")  # features (rendered images' statistics), actions, labels
     recs = store.read_manifest(tmp_path / "ray")
     assert all(np.isfinite(r["duration_s"]) for r in recs)
+
+
+def test_cluster_projection_is_the_smallest_of_the_worker_server_and_driver_caps():
+    from benchmarks.collection import projection
+
+    p = projection({"wall_s": 30.0, "policy_calls": 100}, write_s=0.01, infer_s=0.1, cores_per_machine=2)
+    assert p["per_worker_eph"] == 90.0 and p["per_server_eph"] == 360.0 and p["driver_eph"] == 360000
+    # 1 machine: 2 workers x 90 = 180 < one server's 360; 16 machines: 32 x 90 = 2880 < 16 x 360
+    assert [t["episodes_per_hour"] for t in p["table"]] == [180, 720, 2880, 11520]
+    p = projection({"wall_s": 30.0, "policy_calls": 100}, write_s=0.01, infer_s=0.1, cores_per_machine=16)
+    assert [t["episodes_per_hour"] for t in p["table"]] == [360, 1440, 5760, 23040]  # server-bound
