@@ -19,17 +19,34 @@ A rollout is flagged at the first t with s_t ≥ band(t). All α are calibrated 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import dataclasses
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 import numpy as np
 
 D1_FRACTION = 0.3
 H_EPS = 1e-8
 
+# Shapes (jaxtyping; n rollouts, t steps, a calibrated α). Named rather than inline: ruff reads
+# a string inside an annotation as a forward reference (F722).
+Scores = Float[ArrayLike, "n t"]
+Mask = Bool[ArrayLike, "n t"]
+Lengths = Int[ArrayLike, " n"]
+Alphas = Float[ArrayLike, " a"]
+Band = Float[ArrayLike, " t_band"]
+AnyBands = Float[ArrayLike, "*a t_band"]  # one band, or one per α
+ExtendedBands = Float[Array, "*a t"]
+Padded = Float[Array, "n t"]
+CalibratedAlphas = Float[np.ndarray, " a"]
+CalibratedBands = Float[np.ndarray, "a t"]
+OneBand = Float[np.ndarray, " t"]
+FirstFlags = Int[Array, " n"]
 
-def pad_with_last(scores: jax.Array, lengths: jax.Array, length: int | None = None) -> jax.Array:
+
+def pad_with_last(scores: Scores, lengths: Lengths, length: int | None = None) -> Padded:
     """[n, T] scores valid up to ``lengths`` → [n, length] with each row's last valid value repeated."""
     T = scores.shape[1] if length is None else length
     t = jnp.arange(T)[None, :]
@@ -49,22 +66,22 @@ def _band_one_alpha(y1: jax.Array, y2: jax.Array, alpha: jax.Array):
     h = jnp.max(jnp.where(keep[:, None], dev, -jnp.inf), axis=0) + H_EPS
     r = jnp.max((y2 - mu) / h, axis=1)
     w = jnp.quantile(r, 1.0 - alpha)  # numpy's default "linear" method
-    return mu + w * h, mu, h, w
+    return mu + w * h
 
 
 @dataclasses.dataclass(frozen=True)
 class Bands:
-    alphas: np.ndarray  # [A]
-    upper: np.ndarray  # [A, T] the thresholds δ_t
-    mean: np.ndarray  # [A, T] μ(t) (same for every α)
-    width: np.ndarray  # [A, T] h(t)
-    w: np.ndarray  # [A]
+    """The calibrated thresholds δ_t, one row per α (μ, h and w stay inside the calibration)."""
+
+    alphas: CalibratedAlphas  # float32, as calibrated
+    upper: CalibratedBands  # the thresholds δ_t
 
     def index(self, alpha: float) -> int:
         """Row of ``alpha`` in this band's α grid (see :func:`alpha_index`)."""
         return alpha_index(self.alphas, alpha)
 
-    def at(self, alpha: float) -> np.ndarray:
+    def at(self, alpha: float) -> OneBand:
+        """The band of ``alpha`` ([t]); KeyError if it was not calibrated."""
         return self.upper[self.index(alpha)]
 
 
@@ -72,7 +89,7 @@ class Bands:
 ALPHA_TOL = 1e-6
 
 
-def alpha_index(alphas, alpha: float) -> int:
+def alpha_index(alphas: Alphas, alpha: float) -> int:
     """The one place a calibrated α is looked up: the row of ``alpha`` in ``alphas``.
 
     Raises ``KeyError`` naming the calibrated grid when ``alpha`` is not in it (within
@@ -88,6 +105,16 @@ def alpha_index(alphas, alpha: float) -> int:
     raise KeyError(f"alpha {alpha} was not calibrated; calibrated alphas: {shown}")
 
 
+def with_alpha(alphas: Sequence[float], alpha: float) -> tuple[float, ...]:
+    """``alphas`` plus ``alpha`` (sorted in) unless :func:`alpha_index` already finds it: the α a
+    table reports must be one that was calibrated."""
+    try:
+        alpha_index(alphas, alpha)
+        return tuple(alphas)
+    except KeyError:
+        return tuple(sorted([*alphas, float(alpha)]))
+
+
 @jax.jit
 def _calibrate(y: jax.Array, perm: jax.Array, alphas: jax.Array):
     y = y[perm]
@@ -96,9 +123,9 @@ def _calibrate(y: jax.Array, perm: jax.Array, alphas: jax.Array):
 
 
 def calibrate(
-    scores: np.ndarray, lengths: np.ndarray, alphas, *, seed: int = 0, length: int | None = None
+    scores: Scores, lengths: Lengths, alphas: Alphas, *, seed: int = 0, length: int | None = None
 ) -> Bands:
-    """Bands for every α from successful calibration rollouts ``scores`` [n, T] (valid to ``lengths``).
+    """Bands for every α from successful calibration rollouts ``scores`` (valid to ``lengths``).
 
     ``length`` sets the band's horizon (default: the longest calibration rollout)."""
     scores = np.asarray(scores, np.float32)
@@ -116,19 +143,19 @@ def calibrate(
     T = int(lengths.max()) if length is None else int(length)
     y = pad_with_last(jnp.asarray(scores), jnp.asarray(lengths), T)
     perm = jax.random.permutation(jax.random.key(seed), n)
-    upper, mu, h, w = _calibrate(y, perm, jnp.asarray(alphas))
-    return Bands(alphas=alphas, upper=np.asarray(upper), mean=np.asarray(mu), width=np.asarray(h), w=np.asarray(w))
+    upper = _calibrate(y, perm, jnp.asarray(alphas))
+    return Bands(alphas=alphas, upper=np.asarray(upper))
 
 
-def extend_band(band: jax.Array, length: int) -> jax.Array:
+def extend_band(band: AnyBands, length: int) -> ExtendedBands:
     """A band defined for T_band steps, used for ``length`` steps: past its end, its last value."""
     band = jnp.asarray(band)
     idx = jnp.minimum(jnp.arange(length), band.shape[-1] - 1)
     return band[..., idx]
 
 
-def first_flag(scores: jax.Array, mask: jax.Array, band: jax.Array) -> jax.Array:
-    """Index of the first valid step with s_t ≥ band(t), or -1 if never (rows of [N, T])."""
+def first_flag(scores: Scores, mask: Mask, band: Band) -> FirstFlags:
+    """Per rollout, the index of the first valid step with s_t ≥ band(t), or -1 if never."""
     b = extend_band(band, scores.shape[-1])
     hit = (scores >= b) & mask
     return jnp.where(hit.any(-1), jnp.argmax(hit, axis=-1), -1).astype(jnp.int32)

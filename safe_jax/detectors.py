@@ -1,8 +1,8 @@
 """SAFE detectors (paper §3.2, App. A): SAFE-MLP and SAFE-LSTM as flax.nnx modules.
 
 Both expose two views of the same computation:
-  * offline ``__call__(x [B,T,D], mask [B,T]) -> scores [B,T]`` for training / evaluation,
-  * streaming ``init_carry() / step(carry, x [D]) -> (carry, score)``, what the online monitor
+  * offline ``__call__(x, mask) -> scores`` ([b, t, d], [b, t] → [b, t]) for training / evaluation,
+  * streaming ``init_carry() / step(carry, x) -> (carry, score)`` (x: [d]), what the online monitor
     runs once per policy call; equal to the offline scores step by step.
 """
 
@@ -11,11 +11,23 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from flax import nnx
 import jax
 import jax.numpy as jnp
-from flax import nnx
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 ModelKind = Literal["mlp", "lstm"]
+
+# Shapes (jaxtyping; b rollouts, t steps, d feature dim, h LSTM width; "*b" any leading batch
+# axes). Named rather than inline: ruff reads a string inside an annotation as a forward reference (F722).
+Features = Float[ArrayLike, "*b t d"]
+Mask = Bool[ArrayLike, "*b t"]
+Scores = Float[Array, "*b t"]
+Feature = Float[ArrayLike, "*b d"]  # one policy call's feature
+StepScore = Float[Array, "*b"]
+MLPCarry = Float[Array, "*b"]  # the running sum
+LSTMState = Float[Array, "*b h"]
+LSTMCarry = tuple[LSTMState, LSTMState]  # (c, h)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,16 +52,16 @@ class SafeMLP(nnx.Module):
         self.hidden_layer = nnx.Linear(input_dim, hidden, rngs=rngs)
         self.out = nnx.Linear(hidden, 1, rngs=rngs)
 
-    def step_prob(self, x: jax.Array) -> jax.Array:
+    def step_prob(self, x: Feature) -> StepScore:
         return jax.nn.sigmoid(self.out(jax.nn.relu(self.hidden_layer(x)))[..., 0])
 
-    def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
+    def __call__(self, x: Features, mask: Mask) -> Scores:
         return jnp.cumsum(self.step_prob(x) * mask, axis=-1)
 
-    def init_carry(self) -> jax.Array:
+    def init_carry(self) -> MLPCarry:
         return jnp.zeros((), jnp.float32)
 
-    def step(self, carry: jax.Array, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def step(self, carry: MLPCarry, x: Feature) -> tuple[MLPCarry, StepScore]:
         s = carry + self.step_prob(x)
         return s, s
 
@@ -67,7 +79,7 @@ class SafeLSTM(nnx.Module):
         self.recurrent = nnx.Linear(hidden, 4 * hidden, use_bias=False, rngs=rngs)
         self.out = nnx.Linear(hidden, 1, rngs=rngs)
 
-    def init_carry(self, batch_shape: tuple[int, ...] = ()) -> tuple[jax.Array, jax.Array]:
+    def init_carry(self, batch_shape: tuple[int, ...] = ()) -> LSTMCarry:
         z = jnp.zeros((*batch_shape, self.hidden), jnp.float32)
         return (z, z)
 
@@ -78,10 +90,10 @@ class SafeLSTM(nnx.Module):
         h = jax.nn.sigmoid(o) * jnp.tanh(c)
         return (c, h), jax.nn.sigmoid(self.out(h)[..., 0])
 
-    def step(self, carry, x):
+    def step(self, carry: LSTMCarry, x: Feature) -> tuple[LSTMCarry, StepScore]:
         return self._cell(carry, self.input_proj(x))
 
-    def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
+    def __call__(self, x: Features, mask: Mask) -> Scores:
         # Padding sits at the end of each row, so steps past a rollout's length never feed
         # back into its valid steps; they are computed and ignored (static shapes).
         del mask
@@ -90,30 +102,33 @@ class SafeLSTM(nnx.Module):
         return jnp.moveaxis(s, 0, -1)
 
 
-def build(config: DetectorConfig, rngs: nnx.Rngs) -> nnx.Module:
+def build(config: DetectorConfig, rngs: nnx.Rngs) -> SafeMLP | SafeLSTM:
     cls = SafeMLP if config.kind == "mlp" else SafeLSTM
     return cls(config.input_dim, config.hidden, rngs=rngs)
 
 
-def split_params(config: DetectorConfig, seed: int | jax.Array = 0):
+def split_params(config: DetectorConfig, seed: int | jax.Array = 0) -> tuple[nnx.GraphDef, nnx.State]:
     """(graphdef, params) of a freshly initialised detector. ``seed`` may be traced (vmap)."""
     return nnx.split(build(config, nnx.Rngs(seed)))
 
 
-def abstract_graphdef(config: DetectorConfig):
+def abstract_graphdef(config: DetectorConfig) -> nnx.GraphDef:
     """The module structure without allocating weights (for merging params loaded from disk)."""
     graphdef, _ = nnx.split(nnx.eval_shape(lambda: build(config, nnx.Rngs(0))))
     return graphdef
 
 
-def offline_scores(graphdef, params, x, mask):
+def offline_scores(graphdef: nnx.GraphDef, params: nnx.State, x: Features, mask: Mask) -> Scores:
+    """Scores of every step of padded rollouts (padded steps are computed and meaningless)."""
     return nnx.merge(graphdef, params)(x, mask)
 
 
-def stream_init(graphdef, params):
+def stream_init(graphdef: nnx.GraphDef, params: nnx.State) -> MLPCarry | LSTMCarry:
     return nnx.merge(graphdef, params).init_carry()
 
 
-def stream_step(graphdef, params, carry, x):
+def stream_step(
+    graphdef: nnx.GraphDef, params: nnx.State, carry: MLPCarry | LSTMCarry, x: Feature
+) -> tuple[MLPCarry | LSTMCarry, StepScore]:
     """One streaming step; pure in (params, carry, x) so it can be fused into the policy's jit."""
     return nnx.merge(graphdef, params).step(carry, x)

@@ -11,12 +11,30 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 import numpy as np
 
 from safe_jax import conformal
 
+# Shapes (jaxtyping; n rollouts, t steps, a CP bands). Named rather than inline: ruff reads a
+# string inside an annotation as a forward reference (F722).
+Values = Float[ArrayLike, "*b n"]  # one score per rollout, optionally batched (vmap)
+ValueLabels = Int[ArrayLike, "*b n"]
+ValueMask = Bool[ArrayLike, "*b n"]
+Scores = Float[ArrayLike, "n t"]
+Mask = Bool[ArrayLike, "n t"]
+PerRollout = Int[ArrayLike, " n"]  # labels (1 = failure), lengths, horizons, task ids
+RolloutMask = Bool[ArrayLike, " n"]
+Bands = Float[ArrayLike, "a t_band"]
+PerRolloutMax = Float[Array, " n"]
+PerBand = Float[Array, " a"]
+AUC = Float[Array, ""]
+Curve = Float[np.ndarray, " k"]  # one point per distinct threshold (+ the origin)
+PerRolloutNp = Int[np.ndarray, " n"]
+RolloutValues = Float[ArrayLike, " n"]
 
-def roc_auc(scores: jax.Array, labels: jax.Array, valid: jax.Array | None = None) -> jax.Array:
+
+def roc_auc(scores: Values, labels: ValueLabels, valid: ValueMask | None = None) -> AUC:
     """Area under the ROC curve (ties count ½), = the Mann–Whitney U statistic / (P·N).
 
     Rank based, O(n log n), static shapes: ``valid`` excludes entries (for vmapped use).
@@ -39,7 +57,7 @@ def roc_auc(scores: jax.Array, labels: jax.Array, valid: jax.Array | None = None
     return jnp.where((n_pos > 0) & (n_neg > 0), u / (n_pos * n_neg), jnp.nan)
 
 
-def roc_curve(scores: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def roc_curve(scores: RolloutValues, labels: PerRollout) -> tuple[Curve, Curve]:
     """(FPR, TPR) at every distinct threshold, for plotting."""
     scores = np.asarray(scores, np.float64)
     labels = np.asarray(labels).astype(bool)
@@ -52,7 +70,7 @@ def roc_curve(scores: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.nd
     return np.r_[0.0, fps / N], np.r_[0.0, tps / P]
 
 
-def task_min_lengths(lengths: np.ndarray, task_ids: np.ndarray) -> np.ndarray:
+def task_min_lengths(lengths: PerRollout, task_ids: PerRollout) -> PerRolloutNp:
     """Per rollout: the minimum length over all rollouts of its task (the paper's T)."""
     lengths = np.asarray(lengths)
     task_ids = np.asarray(task_ids)
@@ -63,8 +81,8 @@ def task_min_lengths(lengths: np.ndarray, task_ids: np.ndarray) -> np.ndarray:
     return out
 
 
-def max_score_until(scores: jax.Array, mask: jax.Array, horizon: jax.Array | None = None) -> jax.Array:
-    """max_{t < horizon} s_t over valid steps ([N, T] → [N]); ``horizon=None`` = whole rollout."""
+def max_score_until(scores: Scores, mask: Mask, horizon: PerRollout | None = None) -> PerRolloutMax:
+    """Per rollout, max_{t < horizon} s_t over valid steps; ``horizon=None`` = whole rollout."""
     T = scores.shape[-1]
     ok = jnp.asarray(mask, bool)
     if horizon is not None:
@@ -72,7 +90,9 @@ def max_score_until(scores: jax.Array, mask: jax.Array, horizon: jax.Array | Non
     return jnp.max(jnp.where(ok, scores, -jnp.inf), axis=-1)
 
 
-def auc_at_task_horizon(scores, mask, labels, horizon, valid=None):
+def auc_at_task_horizon(
+    scores: Scores, mask: Mask, labels: PerRollout, horizon: PerRollout, valid: RolloutMask | None = None
+) -> AUC:
     """The headline: ROC-AUC of max_{t<T_task} s_t."""
     return roc_auc(max_score_until(scores, mask, horizon), labels, valid)
 
@@ -92,16 +112,12 @@ def _cp_one(scores, mask, lengths, labels, band, valid):
 
 
 @jax.jit
-def cp_metrics(scores, mask, lengths, labels, bands, valid=None):
-    """TPR / TNR / FPR / bal-acc / T-det for each band row of ``bands`` [A, T_band] → dict of [A]."""
+def cp_metrics(
+    scores: Scores, mask: Mask, lengths: PerRollout, labels: PerRollout, bands: Bands, valid: RolloutMask | None = None
+) -> dict[str, PerBand]:
+    """TPR / TNR / FPR / bal-acc / T-det under each row of ``bands`` (keys of results.CP_RATES)."""
     if valid is None:
         valid = jnp.ones(labels.shape, bool)
     return jax.vmap(_cp_one, in_axes=(None, None, None, None, 0, None))(
         scores, mask, lengths, labels, bands, valid
     )
-
-
-def mean_std(values) -> dict:
-    v = np.asarray(values, np.float64)
-    v = v[np.isfinite(v)]
-    return {"mean": float(v.mean()) if v.size else float("nan"), "std": float(v.std()) if v.size else float("nan"), "n": int(v.size)}

@@ -2,41 +2,52 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 import json
-import math
-import platform
+import os
 from pathlib import Path
+import platform
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from safe_jax import metrics, plots
+from safe_jax.results import MeanStd, MethodResult
 from safe_jax.store import RolloutBatch, json_default
 from safe_jax.synthetic import is_synthetic
+
+if TYPE_CHECKING:
+    from safe_jax.evaluate import ProtocolResult
 
 SYNTHETIC_BANNER = "SYNTHETIC DATA: planted-signal rollouts generated in code, not robot rollouts"
 
 
-def _fmt(ms: dict, scale: float = 100.0) -> str:
-    if not ms or ms.get("n", 0) == 0 or not math.isfinite(ms.get("mean", float("nan"))):
+def _fmt(ms: MeanStd | None, scale: float = 100.0) -> str:
+    if ms is None or ms.empty:
         return "–"
-    return f"{ms['mean'] * scale:.2f} ± {ms['std'] * scale:.2f}"
+    return f"{ms.mean * scale:.2f} ± {ms.std * scale:.2f}"
 
 
-def markdown_table(results: dict, *, alpha: float, data_note: str) -> str:
+def _at(row: MethodResult, alpha: float) -> MethodResult:
+    """``row`` summarised at ``alpha`` (re-summarised from its seeds if it was summarised elsewhere)."""
+    return row if row.summary.alpha == float(alpha) else row.at_alpha(alpha)
+
+
+def markdown_table(rows: Mapping[str, MethodResult], *, alpha: float, data_note: str) -> str:
     lines = [f"_{data_note}_", ""] if data_note else []
     lines += [
-        "| Method | ROC-AUC seen | ROC-AUC unseen | bal-acc unseen @α | T-det unseen @α | TPR unseen @α | TNR unseen @α |",
+        "| Method | ROC-AUC seen | ROC-AUC unseen | bal-acc unseen @α | T-det unseen @α "
+        "| TPR unseen @α | TNR unseen @α |",
         "|---|---|---|---|---|---|---|",
     ]
-    for name, r in results.items():
-        s = r["summary"]
-        a = f"@{alpha:g}"
+    for name, row in rows.items():
+        s = _at(row, alpha).summary
+        cp = s.cp_unseen
         lines.append(
-            f"| {name} | {_fmt(s['auc_seen'])} | {_fmt(s['auc_unseen'])} | {_fmt(s.get('cp_unseen_bal_acc' + a, {}))} "
-            f"| {_fmt(s.get('cp_unseen_t_det' + a, {}), 1.0)} | {_fmt(s.get('cp_unseen_tpr' + a, {}))} "
-            f"| {_fmt(s.get('cp_unseen_tnr' + a, {}))} |"
+            f"| {name} | {_fmt(s.auc_seen)} | {_fmt(s.auc_unseen)} | {_fmt(cp and cp.bal_acc)} "
+            f"| {_fmt(cp and cp.t_det, 1.0)} | {_fmt(cp and cp.tpr)} | {_fmt(cp and cp.tnr)} |"
         )
-    n_seeds = max((len(r.get("per_seed", [])) for r in results.values()), default=0)
+    n_seeds = max((len(r.per_seed) for r in rows.values()), default=0)
     lines += [
         "",
         f"ROC-AUC of max_{{t<T_task}} s_t (T_task = the task's shortest rollout), ×100, mean ± std over "
@@ -48,8 +59,6 @@ def markdown_table(results: dict, *, alpha: float, data_note: str) -> str:
 
 def machine() -> dict:
     """CPU model, cores, load, Python / jax versions and devices: stated with every figure."""
-    import os
-
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -75,24 +84,56 @@ def machine() -> dict:
     return info
 
 
-def write_report(out_dir, results: dict, batch: RolloutBatch, *, alpha: float, store: str = "", extra_rows: dict | None = None) -> dict:
-    """``results`` from :func:`safe_jax.evaluate.run_protocol`; ``extra_rows`` (baselines) are
-    merged into the table with the same summary layout."""
+def write_report(
+    out_dir,
+    results: ProtocolResult,
+    batch: RolloutBatch,
+    *,
+    alpha: float,
+    store: str = "",
+    extra_rows: Mapping[str, MethodResult] | None = None,
+) -> dict:
+    """``results`` from :func:`safe_jax.evaluate.run_protocol`; ``extra_rows`` (baselines, from
+    :func:`safe_jax.baselines.harness.report_rows`) join the same table. Returns what
+    metrics.json holds."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     synthetic = is_synthetic(batch)
+    banner = SYNTHETIC_BANNER if synthetic else ""
     note = SYNTHETIC_BANNER if synthetic else f"rollouts: {store} ({batch.num} episodes)"
-    rows = dict(results["models"])
-    if extra_rows:
-        rows.update(extra_rows)
+    rows = {name: _at(row, alpha) for name, row in {**results.methods, **(extra_rows or {})}.items()}
     table = markdown_table(rows, alpha=alpha, data_note=note)
-    proto = results.get("protocol")
+    proto = results.protocol
     if proto:
         ep = proto["train"]["epochs"]
         lstm_ep = proto.get("lstm_epochs") or ep
-        table += (f"\nSAFE training: {ep} epochs (LSTM {lstm_ep}; the paper uses 1000), grid lr {list(proto['grid']['lrs'])} "
-                  f"× λ {list(proto['grid']['l2s'])}, selected on eval-seen ROC-AUC.\n")
-    (out / "table.md").write_text(table)
+        table += (f"\nSAFE training: {ep} epochs (LSTM {lstm_ep}; the paper uses 1000), grid lr "
+                  f"{list(proto['grid']['lrs'])} × λ {list(proto['grid']['l2s'])}, selected on eval-seen ROC-AUC.\n")
+    _write_atomic(out / "table.md", table)
+    pngs = []
+    horizon = metrics.task_min_lengths(batch.lengths, batch.task_ids)
+    for name, seeds in results.artefacts.items():
+        r0 = seeds[0]
+        split, band = r0.split, r0.bands.at(alpha)
+        parts = {"seen": split.eval_seen, "unseen": split.eval_unseen}
+        for part in ("unseen", "seen"):
+            sub = batch.subset(parts[part])
+            pngs.append(plots.score_curves(
+                out / f"scores_{name}_{part}.png", r0.scores[part], sub.lengths, sub.labels, band, alpha=alpha,
+                title=f"{name}: eval-{part} rollouts (split seed {split.seed})", note=banner,
+            ))
+        curves = {}
+        for part, rows_idx in parts.items():
+            sub = batch.subset(rows_idx)
+            mx = np.asarray(metrics.max_score_until(r0.scores[part], sub.mask, horizon[rows_idx]))
+            curves[f"eval-{part}"] = (mx, sub.labels)
+        pngs.append(plots.roc_curves(out / f"roc_{name}.png", curves, title=f"{name} ROC (split seed {split.seed})",
+                                     note=banner))
+    # every row's eval-unseen curve is its mean over seeds, so SAFE and the baselines compare alike
+    curves_ba = {name: (c[0].t_det, c[0].bal_acc) for name, row in rows.items()
+                 if (c := row.cp_unseen_curve()) is not None}
+    if curves_ba:
+        pngs.append(plots.balacc_vs_tdet(out / "balacc_vs_tdet.png", curves_ba, note=banner))
     payload = {
         "synthetic": synthetic,
         "store": store,
@@ -100,44 +141,20 @@ def write_report(out_dir, results: dict, batch: RolloutBatch, *, alpha: float, s
         "n_rollouts": batch.num,
         "n_failures": int(batch.labels.sum()),
         "alpha": alpha,
-        "protocol": results.get("protocol"),
+        "protocol": proto,
         "machine": machine(),
-        "methods": rows,
+        "methods": {name: row.to_json() for name, row in rows.items()},
+        "plots": [p.name for p in pngs],
     }
-    (out / "metrics.json").write_text(json.dumps(payload, indent=1, default=_default))
-    pngs = []
-    raw = results.get("_raw", {})
-    curves_ba = {}
-    for name, seeds in raw.items():
-        r0 = seeds[0]
-        split, bands = r0["split"], r0["bands"]
-        ai = int(np.argmin(np.abs(bands.alphas - alpha)))
-        for part, rows_idx in (("unseen", split.eval_unseen), ("seen", split.eval_seen)):
-            sub = batch.subset(rows_idx)
-            pngs.append(plots.score_curves(
-                out / f"scores_{name}_{part}.png", r0["scores"][part], sub.lengths, sub.labels, bands.upper[ai],
-                alpha=float(bands.alphas[ai]), title=f"{name}: eval-{part} rollouts (split seed {split.seed})",
-                note=SYNTHETIC_BANNER if synthetic else "",
-            ))
-        horizon = metrics.task_min_lengths(batch.lengths, batch.task_ids)
-        curves = {}
-        for part, rows_idx in (("seen", split.eval_seen), ("unseen", split.eval_unseen)):
-            sub = batch.subset(rows_idx)
-            mx = np.asarray(metrics.max_score_until(r0["scores"][part], sub.mask, horizon[rows_idx]))
-            curves[f"eval-{part}"] = (mx, sub.labels)
-        pngs.append(plots.roc_curves(out / f"roc_{name}.png", curves, title=f"{name} ROC (split seed {split.seed})",
-                                     note=SYNTHETIC_BANNER if synthetic else ""))
-        cp = r0["summary"]["cp_unseen"]
-        curves_ba[name] = (np.asarray(cp["t_det"]), np.asarray(cp["bal_acc"]))
-    for name, r in (extra_rows or {}).items():
-        cp = r.get("cp_unseen_curve")
-        if cp:
-            curves_ba[name] = (np.asarray(cp["t_det"]), np.asarray(cp["bal_acc"]))
-    if curves_ba:
-        pngs.append(plots.balacc_vs_tdet(out / "balacc_vs_tdet.png", curves_ba, note=SYNTHETIC_BANNER if synthetic else ""))
-    payload["plots"] = [p.name for p in pngs]
-    (out / "metrics.json").write_text(json.dumps(payload, indent=1, default=_default))
+    _write_atomic(out / "metrics.json", json.dumps(payload, indent=1, default=_default))
     return payload
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Readers see the old file or the new one, never half of one."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def _default(o):

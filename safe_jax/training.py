@@ -9,19 +9,33 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import dataclasses
 import functools
 import math
-from collections.abc import Sequence
 
+from flax import nnx
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 import numpy as np
 import optax
-from flax import nnx
 from tqdm.auto import tqdm
 
 from safe_jax import detectors as det_lib
+from safe_jax.detectors import ModelKind
+
+# Shapes (jaxtyping; n rollouts, t steps, d feature dim, g grid configs, e epochs). Named rather
+# than inline: ruff reads a string inside an annotation as a forward reference (F722).
+Features = Float[ArrayLike, "n t d"]
+Mask = Bool[ArrayLike, "n t"]
+Labels = Int[ArrayLike, " n"]  # 1 = failure
+RowValid = Bool[ArrayLike, " n"]
+Scores = Float[Array, "n t"]
+PerRollout = Float[Array, " n"]
+Scalar = Float[Array, ""]
+GridScores = Float[Array, "g n t"]
+GridLosses = Float[np.ndarray, "g e"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,9 +60,9 @@ class Grid:
             raise ValueError("Grid needs equally long, non-empty lr / l2 / seed vectors")
 
     @classmethod
-    def product(cls, lrs: Sequence[float], l2s: Sequence[float], seeds: Sequence[int] = (0,)) -> "Grid":
+    def product(cls, lrs: Sequence[float], l2s: Sequence[float], seeds: Sequence[int] = (0,)) -> Grid:
         combos = [(a, b, c) for a in lrs for b in l2s for c in seeds]
-        return cls(*map(tuple, zip(*combos)))
+        return cls(*map(tuple, zip(*combos, strict=False)))
 
     def __len__(self) -> int:
         return len(self.lr)
@@ -57,7 +71,7 @@ class Grid:
         return {"lr": self.lr[i], "l2": self.l2[i], "seed": self.seed[i]}
 
 
-def class_weights(labels: jax.Array, valid: jax.Array) -> jax.Array:
+def class_weights(labels: Labels, valid: RowValid) -> PerRollout:
     """Per-rollout weight 1/freq of its class, freq_c = (n_c + 1) / N (the +1 keeps a missing
     class finite). ``valid`` zeroes the rows that only pad a minibatch."""
     v = valid.astype(jnp.float32)
@@ -68,7 +82,7 @@ def class_weights(labels: jax.Array, valid: jax.Array) -> jax.Array:
     return jnp.where(labels == 1, 1.0 / freq_fail, 1.0 / freq_succ) * v
 
 
-def l2_penalty(params) -> jax.Array:
+def l2_penalty(params: nnx.State) -> Scalar:
     """Σ‖W‖² over weight matrices only (every leaf not named 'bias')."""
     total = jnp.zeros((), jnp.float32)
     for path, leaf in jax.tree_util.tree_leaves_with_path(params):
@@ -81,8 +95,8 @@ def l2_penalty(params) -> jax.Array:
     return total
 
 
-def per_rollout_loss(kind: str, scores: jax.Array, mask: jax.Array, labels: jax.Array) -> jax.Array:
-    """[B] loss of each rollout, averaged over its valid steps."""
+def per_rollout_loss(kind: ModelKind, scores: Scores, mask: Mask, labels: Labels) -> PerRollout:
+    """The loss of each rollout, averaged over its valid steps."""
     m = mask.astype(jnp.float32)
     y = labels.astype(jnp.float32)[:, None]
     if kind == "mlp":
@@ -94,7 +108,7 @@ def per_rollout_loss(kind: str, scores: jax.Array, mask: jax.Array, labels: jax.
     return (step * m).sum(1) / jnp.maximum(m.sum(1), 1.0)
 
 
-def make_loss(kind: str, graphdef):
+def make_loss(kind: ModelKind, graphdef: nnx.GraphDef):
     def loss_fn(params, x, mask, labels, row_valid, l2):
         scores = det_lib.offline_scores(graphdef, params, x, mask)
         w = class_weights(labels, row_valid)
@@ -169,10 +183,10 @@ def _compiled(det_cfg: det_lib.DetectorConfig, train_cfg: TrainConfig, n: int, p
     return init, step
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class TrainResult:
-    params: object  # nnx.State pytree with a leading [G] axis
-    losses: np.ndarray  # [G, epochs]
+    params: nnx.State  # every leaf with a leading [g] axis (one entry per grid config)
+    losses: GridLosses
     grid: Grid
     config: det_lib.DetectorConfig
 
@@ -180,10 +194,10 @@ class TrainResult:
 def train_grid(
     det_cfg: det_lib.DetectorConfig,
     grid: Grid,
-    x: np.ndarray,
-    mask: np.ndarray,
-    labels: np.ndarray,
-    train_cfg: TrainConfig = TrainConfig(),
+    x: Features,
+    mask: Mask,
+    labels: Labels,
+    train_cfg: TrainConfig | None = None,
     *,
     chunks: int = 10,
     progress: bool = True,
@@ -193,6 +207,7 @@ def train_grid(
 
     The epochs run as ``chunks`` calls of one compiled scan so that a progress bar can move;
     the program is compiled once and the result is identical to a single scan."""
+    train_cfg = TrainConfig() if train_cfg is None else train_cfg
     x = jnp.asarray(x, jnp.float32)
     mask = jnp.asarray(mask, bool)
     labels = jnp.asarray(labels, jnp.int32)
@@ -212,7 +227,8 @@ def train_grid(
     l2s = jnp.asarray(grid.l2, jnp.float32)
     params, opt_state, keys = init(seeds, lrs)
     all_losses = []
-    bar = tqdm(total=train_cfg.epochs, desc=desc or f"train {det_cfg.kind} x{len(grid)}", disable=not progress, leave=False)
+    bar = tqdm(total=train_cfg.epochs, desc=desc or f"train {det_cfg.kind} x{len(grid)}", disable=not progress,
+               leave=False)
     for _ in range(chunks):
         params, opt_state, keys, losses = step(params, opt_state, keys, lrs, l2s, x, mask, labels)
         losses = np.asarray(losses)
@@ -232,11 +248,11 @@ def _grid_scorer(det_cfg: det_lib.DetectorConfig):
     return jax.jit(jax.vmap(lambda p, x, m: det_lib.offline_scores(graphdef, p, x, m), in_axes=(0, None, None)))
 
 
-def scores_for_grid(det_cfg: det_lib.DetectorConfig, params, x, mask) -> jax.Array:
-    """Offline scores of every grid member: [G, N, T]."""
+def scores_for_grid(det_cfg: det_lib.DetectorConfig, params: nnx.State, x: Features, mask: Mask) -> GridScores:
+    """Offline scores of every grid member."""
     return _grid_scorer(det_cfg)(params, jnp.asarray(x, jnp.float32), jnp.asarray(mask, bool))
 
 
-def index_params(params, i: int):
+def index_params(params: nnx.State, i: int) -> nnx.State:
     """Grid member ``i`` of a stacked params pytree."""
     return jax.tree_util.tree_map(lambda a: a[i], params)

@@ -9,9 +9,10 @@ import json
 import numpy as np
 import pytest
 
-from safe_jax import metrics, splits
+from safe_jax import conformal, metrics, splits
 from safe_jax.baselines import harness, planted, registry
 from safe_jax.baselines.learned_ood import OODConfig
+from safe_jax.results import SeedResult
 
 FAST = registry.BaselineOptions(ood=OODConfig(steps=100, hidden=32, batch_size=64), kmeans_iters=10)
 
@@ -27,37 +28,76 @@ def full_run(batch):
 
 
 def test_full_run_reports_every_row(full_run, tmp_path):
-    rows = full_run["methods"]
+    rows = full_run.methods
     assert list(rows) == [b.key for b in registry.BASELINES]
-    assert all(r["applies"] for r in rows.values())
+    assert all(r.applies for r in rows.values())
     table = harness.format_table(full_run)
     for b in registry.BASELINES:
         assert f"| {b.name}" in table
         row = rows[b.key]
-        assert len(row["per_seed"]) == 2 and row["seen"]["n"] == 2
-        assert 0.0 <= row["seen"]["mean"] <= 1.0 and 0.0 <= row["unseen"]["mean"] <= 1.0
+        assert len(row.per_seed) == 2 and row.summary.auc_seen.n == 2
+        assert 0.0 <= row.summary.auc_seen.mean <= 1.0 and 0.0 <= row.summary.auc_unseen.mean <= 1.0
         # the selected config is one of the method's grid points (+ cumsum where searched)
-        for r in row["per_seed"]:
-            assert set(r["config"]) == set(b.full_grid)
-            assert r["n_configs"] == len(r["grid_seen_auc"])
-            assert r["seen_auc"] == max(g["auc"] for g in r["grid_seen_auc"])
+        for r in row.per_seed:
+            assert set(r.config) == set(b.full_grid)
+            assert r.auc_seen == max(g.auc_seen for g in r.grid_auc_seen)
     # every signal is planted; (per-method strength is tested in test_baselines_planted.py)
-    assert max(r["seen"]["mean"] for r in rows.values()) > 0.9
+    assert max(r.summary.auc_seen.mean for r in rows.values()) > 0.9
     paths = harness.save_report(full_run, tmp_path)
     loaded = json.loads(paths["json"].read_text())
-    assert loaded["methods"]["stac"]["cp"]["alphas"] == pytest.approx(list(harness.DEFAULT_ALPHAS))
+    stac = loaded["methods"]["stac"]
+    assert stac["cp_unseen_curve"]["alphas"] == pytest.approx(list(harness.DEFAULT_ALPHAS))
+    assert stac["summary"]["auc_unseen"]["mean"] == pytest.approx(rows["stac"].summary.auc_unseen.mean)
+    assert [p["auc_seen"] for p in stac["per_seed"]] == [p.auc_seen for p in rows["stac"].per_seed]
+    assert stac["per_seed"][0]["n_configs"] == len(rows["stac"].per_seed[0].grid_auc_seen) == 2  # cumsum on/off
     assert paths["plot"].stat().st_size > 10_000
     assert paths["table"].read_text() == table
 
 
 def test_cp_curves_are_valid_rates(full_run):
-    for key, row in full_run["methods"].items():
-        cp = row["cp"]
-        assert len(cp["bal_acc"]) == len(harness.DEFAULT_ALPHAS)
+    for key, row in full_run.methods.items():
+        mean, _ = row.cp_unseen_curve()
+        assert mean.alphas == pytest.approx(harness.DEFAULT_ALPHAS)
         for k in ("tpr", "tnr", "bal_acc", "t_det"):
-            v = np.asarray(cp[k])
+            v = np.asarray(getattr(mean, k))
             assert ((v >= 0) & (v <= 1)).all(), (key, k, v)
-        np.testing.assert_allclose(cp["bal_acc"], 0.5 * (np.asarray(cp["tpr"]) + np.asarray(cp["tnr"])), atol=1e-6)
+
+
+def _numpy_cp_rates(scores, lengths, labels, band):
+    """TPR / TNR / bal-acc / T-det under one band, by loops: flag at the first t with s_t >= band(t)
+    (the band's last value past its end); T-det = (first flag + 1) / length, 1 if never flagged."""
+    flagged, rel = [], []
+    for s, n in zip(scores, lengths, strict=True):
+        b = band[np.minimum(np.arange(n), len(band) - 1)]
+        hits = np.flatnonzero(s[:n] >= b)
+        flagged.append(hits.size > 0)
+        rel.append((hits[0] + 1) / n if hits.size else 1.0)
+    flagged, rel, fail = np.asarray(flagged), np.asarray(rel), labels == 1
+    tpr, tnr = flagged[fail].mean(), (~flagged[~fail]).mean()
+    return {"tpr": tpr, "tnr": tnr, "bal_acc": (tpr + tnr) / 2, "t_det": rel[fail].mean()}
+
+
+def test_cp_is_calibrated_on_eval_seen_successes_and_measured_on_eval_unseen(batch):
+    """The harness's CP rates for a known score against a loop-by-loop recomputation: a band
+    calibrated on other rollouts (all of eval-seen, or eval-unseen) gives different rates."""
+    sp = splits.task_split(batch.task_ids, 0)
+
+    def score(b):
+        return (np.cumsum(b.features[..., 0], axis=1) * b.mask).astype(np.float32)
+
+    fake = registry.Baseline("fake", "Fake", "Test", {}, False, False, False, lambda b: None,
+                             lambda train, evals, opts: [({}, [score(e) for e in evals])])
+    alphas = (0.1, 0.2, 0.3)
+    t_task = metrics.task_min_lengths(batch.lengths, batch.task_ids)
+    cp = harness.evaluate_method(fake, {"f": batch}, sp, t_task, alphas, FAST).cp_unseen
+    seen, unseen = batch.subset(sp.eval_seen), batch.subset(sp.eval_unseen)
+    ok = seen.labels == 0
+    bands = conformal.calibrate(score(seen)[ok], seen.lengths[ok], alphas, seed=sp.seed, length=batch.mask.shape[1])
+    for i, a in enumerate(alphas):
+        want = _numpy_cp_rates(score(unseen), unseen.lengths, unseen.labels, bands.upper[i])
+        for k, v in want.items():
+            assert cp.rate(k, a) == pytest.approx(v, abs=1e-6), (a, k)
+    assert 0 < cp.tpr[0] < 1 or 0 < cp.tnr[0] < 1, "a degenerate case would not tell bands apart"
 
 
 def test_inapplicable_methods_are_dashes_not_crashes(batch):
@@ -66,11 +106,12 @@ def test_inapplicable_methods_are_dashes_not_crashes(batch):
     bare = dataclasses.replace(batch, extras=one_step)
     res = harness.run_baselines(bare, seeds=(0,), methods="max_prob,action_var,trans_var,stac,stac_single,mahalanobis",
                                 options=FAST, log=None)
-    rows = res["methods"]
-    assert rows["mahalanobis"]["applies"]
+    rows = res.methods
+    assert rows["mahalanobis"].applies
     for key in ("max_prob", "action_var", "trans_var", "stac", "stac_single"):
-        assert not rows[key]["applies"] and rows[key]["reason"]
-    assert "do not overlap" in rows["stac_single"]["reason"]
+        assert not rows[key].applies and rows[key].reason
+        assert rows[key].per_seed == () and rows[key].summary.auc_seen.empty and rows[key].summary.cp_unseen is None
+    assert "do not overlap" in rows["stac_single"].reason
     table = harness.format_table(res)
     assert "| Token Unc. | Max prob. | – | – |" in table
     assert "Not applicable to this data:" in table
@@ -99,17 +140,17 @@ def test_config_is_selected_on_seen_and_reported_on_unseen(batch):
                              lambda b: None, score_grid)
     t_task = metrics.task_min_lengths(batch.lengths, batch.task_ids)
     r = harness.evaluate_method(fake, {"f": batch}, sp, t_task, (0.1,), FAST)
-    assert r["config"] == {"which": "seen_only"}
-    assert r["seen_auc"] == pytest.approx(1.0) and r["unseen_auc"] == pytest.approx(0.0)
+    assert r.config == {"which": "seen_only"}
+    assert r.auc_seen == pytest.approx(1.0) and r.auc_unseen == pytest.approx(0.0)
 
 
 def test_feature_grid_and_consistency_check(batch):
     other = dataclasses.replace(batch, features=batch.features[..., ::-1].copy(), feature_name="other")
     res = harness.run_baselines({"a": batch, "b": other}, seeds=(0,), methods=["mahalanobis", "max_prob"],
                                 options=FAST, log=None)
-    assert res["methods"]["mahalanobis"]["per_seed"][0]["n_configs"] == 4  # 2 features x cumsum
-    assert res["methods"]["mahalanobis"]["per_seed"][0]["config"]["feature"] in ("a", "b")
-    assert "feature" not in res["methods"]["max_prob"]["per_seed"][0]["config"]  # does not use features
+    assert len(res.methods["mahalanobis"].per_seed[0].grid_auc_seen) == 4  # 2 features x cumsum
+    assert res.methods["mahalanobis"].per_seed[0].config["feature"] in ("a", "b")
+    assert "feature" not in res.methods["max_prob"].per_seed[0].config  # does not use features
     shuffled = batch.subset(np.arange(batch.num)[::-1])
     with pytest.raises(ValueError, match="same rollouts"):
         harness.run_baselines({"a": batch, "b": shuffled}, seeds=(0,), methods="mahalanobis", log=None)
@@ -121,11 +162,13 @@ def test_unknown_method_is_a_clear_error(batch):
 
 
 def test_add_rows_puts_another_detector_in_the_table(full_run):
-    res = dict(full_run, methods=dict(full_run["methods"]))
-    harness.add_rows(res, "safe_mlp", "SAFE-MLP", "SAFE (Ours)",
-                     [{"seen_auc": 0.9, "unseen_auc": 0.8}, {"seen_auc": 0.7, "unseen_auc": 0.6}])
+    def seed(i, seen, unseen):
+        return SeedResult(seed=i, config={}, auc_seen=seen, auc_unseen=unseen, grid_auc_seen=(), cp_unseen=None)
+
+    res = harness.add_rows(full_run, "safe_mlp", "SAFE-MLP", "SAFE (Ours)", [seed(0, 0.9, 0.8), seed(1, 0.7, 0.6)])
     table = harness.format_table(res)
     assert "| SAFE (Ours) | SAFE-MLP | 80.00 ± 10.00 | 70.00 ± 10.00 |" in table
+    assert "safe_mlp" not in full_run.methods  # a new run, the old one unchanged
 
 
 def test_cli_on_a_store(tmp_path):
@@ -151,22 +194,37 @@ def test_cli_on_a_store(tmp_path):
     assert cli.extras_in_every_episode(tmp_path / "store") == ["token/logprob", "token/entropy", "actions"]
     res = cli.main(["--store", str(tmp_path / "store"), "--out", str(tmp_path / "out"), "--seeds", "0",
                     "--methods", "mahalanobis,max_prob,action_var,stac_single"])
-    assert res["features"] == ["a:token=last", "a:token=mean"]
-    assert res["methods"]["max_prob"]["applies"] and res["methods"]["stac_single"]["applies"]
-    assert not res["methods"]["action_var"]["applies"]
-    assert res["methods"]["mahalanobis"]["per_seed"][0]["n_configs"] == 4
+    assert res.features == ("a:token=last", "a:token=mean")
+    assert res.methods["max_prob"].applies and res.methods["stac_single"].applies
+    assert not res.methods["action_var"].applies
+    assert len(res.methods["mahalanobis"].per_seed[0].grid_auc_seen) == 4
     assert (tmp_path / "out" / "table.md").read_text().count("| – | – |") == 1
 
 
-def test_report_rows_feed_the_safe_report_table(full_run, batch):
+def test_an_operating_alpha_outside_the_grid_is_calibrated_and_reported(batch):
+    """``alpha`` not in the α grid (0.01 steps): run_baselines must calibrate it, and the report
+    must show that band's numbers, not the nearest calibrated one's."""
     from safe_jax import report
 
+    alpha = 0.125
+    assert min(abs(a - alpha) for a in harness.DEFAULT_ALPHAS) > 1e-3
     bare = dataclasses.replace(batch, extras={})
-    res = harness.run_baselines(bare, seeds=(0,), methods="max_prob,knn_cosine", alpha=0.15, options=FAST, log=None)
-    rows = harness.report_rows(res, alpha=0.15)
+    res = harness.run_baselines(bare, seeds=(0,), methods="max_prob,knn_cosine", alpha=alpha, options=FAST, log=None)
+    assert alpha in res.alphas and len(res.alphas) == len(harness.DEFAULT_ALPHAS) + 1
+    assert list(res.alphas) == sorted(res.alphas)
+    rows = harness.report_rows(res, alpha=alpha)
     assert set(rows) == {"Max prob.", "Cosine dist. k-NN"}
-    table = report.markdown_table(rows, alpha=0.15, data_note="")
-    assert "| Max prob. | – | – |" in table
-    knn = rows["Cosine dist. k-NN"]["summary"]
-    assert knn["auc_seen"]["n"] == 1 and "cp_unseen_bal_acc@0.15" in knn
-    assert 0.15 in res["alphas"] or any(abs(a - 0.15) < 1e-9 for a in res["alphas"])
+    knn = rows["Cosine dist. k-NN"]
+    cp = knn.per_seed[0].cp_unseen
+    i = cp.index(alpha)
+    assert cp.alphas[i] == pytest.approx(alpha, abs=1e-6)
+    assert knn.summary.alpha == alpha and knn.summary.cp_unseen.bal_acc.mean == cp.bal_acc[i]
+    table = report.markdown_table(rows, alpha=alpha, data_note="")
+    assert "| Max prob. | – | – |" in table and "CP columns at α = 0.125:" in table
+    s = knn.summary
+    assert (f"| Cosine dist. k-NN | {100 * s.auc_seen.mean:.2f} ± 0.00 | {100 * s.auc_unseen.mean:.2f} ± 0.00 "
+            f"| {100 * cp.bal_acc[i]:.2f} ± 0.00 | {cp.t_det[i]:.2f} ± 0.00 | {100 * cp.tpr[i]:.2f} ± 0.00 "
+            f"| {100 * cp.tnr[i]:.2f} ± 0.00 |") in table
+    # an α that was never calibrated is refused, not silently replaced by its nearest neighbour
+    with pytest.raises(KeyError, match="not calibrated"):
+        harness.report_rows(res, alpha=0.135)

@@ -9,6 +9,7 @@ Public API::
 
 from safe_jax.baselines.harness import (
     DEFAULT_ALPHAS,
+    BaselineRun,
     add_rows,
     evaluate_method,
     format_table,
@@ -16,11 +17,11 @@ from safe_jax.baselines.harness import (
     report_rows,
     run_baselines,
     save_report,
-    summarize,
 )
 from safe_jax.baselines.registry import BASELINE_EXTRAS, BASELINES, BY_KEY, Baseline, BaselineOptions, select
 
 __all__ = [
-    "BASELINES", "BASELINE_EXTRAS", "BY_KEY", "Baseline", "BaselineOptions", "DEFAULT_ALPHAS", "add_rows",
-    "evaluate_method", "format_table", "plot_cp_curves", "report_rows", "run_baselines", "save_report", "select", "summarize",
+    "BASELINES", "BASELINE_EXTRAS", "BY_KEY", "DEFAULT_ALPHAS", "Baseline", "BaselineOptions", "BaselineRun",
+    "add_rows", "evaluate_method", "format_table", "plot_cp_curves", "report_rows", "run_baselines", "save_report",
+    "select",
 ]

@@ -6,20 +6,21 @@ ROC-AUC of ``max_{t<T_task} s_t``, and report eval-unseen at that config. With t
 scores, a functional CP band is calibrated on the eval-seen successes for every α and
 evaluated on eval-unseen (TPR / TNR / bal-acc / T-det), as in the paper's Fig. 3.
 
-``run_baselines`` returns a JSON-ready dict; ``format_table`` renders it in the layout of
-Table 1 (group | method | seen | unseen, ROC-AUC × 100, mean ± std over seeds);
+``run_baselines`` returns a :class:`BaselineRun` of :class:`safe_jax.results.MethodResult`
+rows (the type SAFE's rows have too; ``to_json()`` for files); ``format_table`` renders it in
+the layout of Table 1 (group | method | seen | unseen, ROC-AUC × 100, mean ± std over seeds);
 ``plot_cp_curves`` draws bal-acc vs T-det for every method on one figure. Other detectors
 (SAFE-MLP/LSTM) join the same table through :func:`add_rows`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 import dataclasses
 import json
 import math
-import time
-from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+import time
 
 import jax
 import jax.numpy as jnp
@@ -28,12 +29,12 @@ import numpy as np
 from safe_jax import conformal, evaluate, metrics, splits
 from safe_jax.baselines import registry
 from safe_jax.baselines.common import cumsum_scores
+from safe_jax.results import CPMetrics, GridPoint, MeanStd, MethodResult, SeedResult
 from safe_jax.store import RolloutBatch
 
 # the same α grid and operating point as SAFE's protocol, so rows are comparable
 DEFAULT_ALPHAS = tuple(evaluate.DEFAULT_ALPHAS)
 DEFAULT_ALPHA = evaluate.ProtocolConfig.alpha
-CP_KEYS = ("tpr", "tnr", "fpr", "bal_acc", "t_det")
 NOT_APPLICABLE = "–"
 
 
@@ -58,7 +59,8 @@ def _as_feature_dict(batch: RolloutBatch | Mapping[str, RolloutBatch]) -> dict[s
             and (not b.keys or not ref.keys or b.keys == ref.keys)
         )
         if not same:
-            raise ValueError(f"feature batch {name!r} does not hold the same rollouts (keys/labels/tasks/lengths) as the first")
+            raise ValueError(
+                f"feature batch {name!r} does not hold the same rollouts (keys/labels/tasks/lengths) as the first")
     return batches
 
 
@@ -71,7 +73,8 @@ def _aucs(scores, mask, labels, horizon):
     return jax.vmap(lambda s: metrics.auc_at_task_horizon(s, mask, labels, horizon))(scores)
 
 
-def _cp(seen: RolloutBatch, s_seen: np.ndarray, unseen: RolloutBatch, s_unseen: np.ndarray, alphas, seed: int):
+def _cp(seen: RolloutBatch, s_seen: np.ndarray, unseen: RolloutBatch, s_unseen: np.ndarray, alphas,
+        seed: int) -> CPMetrics | None:
     """Calibrate on eval-seen successes, evaluate on eval-unseen; None if too few successes."""
     ok = seen.labels == 0
     if ok.sum() < 4:
@@ -81,9 +84,7 @@ def _cp(seen: RolloutBatch, s_seen: np.ndarray, unseen: RolloutBatch, s_unseen: 
         jnp.asarray(s_unseen), jnp.asarray(unseen.mask), jnp.asarray(unseen.lengths), jnp.asarray(unseen.labels),
         jnp.asarray(bands.upper),
     )
-    out = {k: np.asarray(m[k]).tolist() for k in CP_KEYS}
-    out["alphas"] = [float(a) for a in bands.alphas]
-    return out
+    return CPMetrics.from_arrays(bands.alphas, m)
 
 
 def evaluate_method(
@@ -93,14 +94,15 @@ def evaluate_method(
     t_task: np.ndarray,
     alphas: Sequence[float],
     opts: registry.BaselineOptions,
-) -> dict:
+) -> SeedResult:
     """One method on one split: grid search on eval-seen, report eval-unseen + CP curves."""
     ref = next(iter(batches.values()))
     feats = batches if method.uses_features else {ref.feature_name: ref}
     seen_ref, unseen_ref = ref.subset(split.eval_seen), ref.subset(split.eval_unseen)
     configs, seen_scores, unseen_scores = [], [], []
     for fname, b in feats.items():
-        scored = method.score_grid(b.subset(split.train), [b.subset(split.eval_seen), b.subset(split.eval_unseen)], opts)
+        evals = [b.subset(split.eval_seen), b.subset(split.eval_unseen)]
+        scored = method.score_grid(b.subset(split.train), evals, opts)
         for cfg, (s_seen, s_unseen) in scored:
             for cs in (False, True) if method.cumsum else (None,):
                 c = dict(cfg)
@@ -123,31 +125,35 @@ def evaluate_method(
     unseen_auc = float(
         metrics.auc_at_task_horizon(jnp.asarray(unseen_scores[best]), unseen_ref.mask, unseen_ref.labels, h_unseen)
     )
-    return {
-        "seed": split.seed,
-        "config": configs[best],
-        "seen_auc": float(seen_auc[best]),
-        "unseen_auc": unseen_auc,
-        "n_configs": len(configs),
-        "grid_seen_auc": [{"config": c, "auc": float(v)} for c, v in zip(configs, seen_auc)],
-        "cp": _cp(seen_ref, seen_scores[best], unseen_ref, unseen_scores[best], alphas, split.seed),
-    }
+    return SeedResult(
+        seed=split.seed,
+        config=configs[best],
+        auc_seen=float(seen_auc[best]),
+        auc_unseen=unseen_auc,
+        grid_auc_seen=tuple(GridPoint(c, float(v)) for c, v in zip(configs, seen_auc, strict=False)),
+        cp_unseen=_cp(seen_ref, seen_scores[best], unseen_ref, unseen_scores[best], alphas, split.seed),
+        split=split.to_json(),
+    )
 
 
-def summarize(per_seed: Sequence[dict]) -> dict:
-    """Mean ± std over seeds of the AUCs and of the CP curves (per α)."""
-    out = {
-        "seen": metrics.mean_std([r["seen_auc"] for r in per_seed]),
-        "unseen": metrics.mean_std([r["unseen_auc"] for r in per_seed]),
-    }
-    cps = [r["cp"] for r in per_seed if r.get("cp")]
-    if cps:
-        out["cp"] = {"alphas": cps[0]["alphas"]}
-        for k in CP_KEYS:
-            v = np.asarray([c[k] for c in cps], np.float64)
-            out["cp"][k] = v.mean(0).tolist()
-            out["cp"][k + "_std"] = v.std(0).tolist()
-    return out
+@dataclasses.dataclass(frozen=True)
+class BaselineRun:
+    """Every selected baseline over every seed: one :class:`MethodResult` per method key,
+    summarised at the operating ``alpha`` (which is always among the calibrated ``alphas``)."""
+
+    features: tuple[str, ...]
+    seeds: tuple[int, ...]
+    alphas: tuple[float, ...]
+    alpha: float
+    splits: tuple[Mapping, ...]  # splits.Split.to_json() per seed
+    methods: Mapping[str, MethodResult]
+
+    def to_json(self) -> dict:
+        return {
+            "features": list(self.features), "seeds": list(self.seeds), "alphas": list(self.alphas),
+            "alpha": self.alpha, "splits": [dict(s) for s in self.splits],
+            "methods": {k: m.to_json() for k, m in self.methods.items()},
+        }
 
 
 def run_baselines(
@@ -157,34 +163,28 @@ def run_baselines(
     alphas: Sequence[float] = DEFAULT_ALPHAS,
     *,
     alpha: float | None = None,
-    options: registry.BaselineOptions = registry.BaselineOptions(),
+    options: registry.BaselineOptions | None = None,
     log: Callable[[str], None] | None = print,
-) -> dict:
+) -> BaselineRun:
     """Every selected baseline over every seed's task split; see the module docstring.
 
-    ``alpha`` (optional) is added to ``alphas`` so that :func:`report_rows` can report it.
-    A method that does not apply to the data (no token stats, samples or chunk overlap)
-    gets ``{"applies": False, "reason": ...}`` and is shown as "–"."""
-    if alpha is not None and not np.isclose(np.asarray(alphas), alpha).any():
-        alphas = tuple(sorted([*alphas, float(alpha)]))
+    ``alpha`` (default :data:`DEFAULT_ALPHA`) is the operating point of the rows' summaries; it
+    is added to ``alphas`` if not already calibrated there. A method that does not apply to the
+    data (no token stats, samples or chunk overlap) gets a row with its ``reason``, shown as "–"."""
+    options = registry.BaselineOptions() if options is None else options
+    alpha = DEFAULT_ALPHA if alpha is None else float(alpha)
+    alphas = conformal.with_alpha(tuple(float(a) for a in alphas), alpha)
     batches = _as_feature_dict(batch)
     ref = next(iter(batches.values()))
     ref.require_both_classes("baseline evaluation")
     t_task = metrics.task_min_lengths(ref.lengths, ref.task_ids)
     split_list = [splits.task_split(ref.task_ids, int(s)) for s in seeds]
-    results = {
-        "features": list(batches),
-        "seeds": [int(s) for s in seeds],
-        "alphas": [float(a) for a in alphas],
-        "splits": [s.to_json() for s in split_list],
-        "methods": {},
-    }
+    rows = {}
     for m in registry.select(methods):
-        row = {"name": m.name, "group": m.group, "needs_samples": m.needs_samples, "grid": _jsonable(m.full_grid)}
+        common = {"needs_samples": m.needs_samples, "search_grid": m.full_grid}
         reason = m.why_not(ref)
         if reason is not None:
-            row.update(applies=False, reason=reason)
-            results["methods"][m.key] = row
+            rows[m.key] = MethodResult.not_applicable(m.name, m.key, m.group, reason, alpha, **common)
             if log:
                 log(f"{m.name}: {NOT_APPLICABLE} ({reason})")
             continue
@@ -193,66 +193,52 @@ def run_baselines(
         for sp in split_list:
             sub_opts = dataclasses.replace(options, seed=options.seed + sp.seed)
             per_seed.append(evaluate_method(m, batches, sp, t_task, alphas, sub_opts))
-        row.update(applies=True, per_seed=per_seed, seconds=time.perf_counter() - t0, **summarize(per_seed))
-        results["methods"][m.key] = row
+        row = MethodResult.of(m.name, m.key, m.group, per_seed, alpha, seconds=time.perf_counter() - t0, **common)
+        rows[m.key] = row
         if log:
-            log(f"{m.name}: seen {_pm(row['seen'])}  unseen {_pm(row['unseen'])}  ({row['seconds']:.1f} s)")
-    return results
+            log(f"{m.name}: seen {_pm(row.summary.auc_seen)}  unseen {_pm(row.summary.auc_unseen)}  "
+                f"({row.seconds:.1f} s)")
+    return BaselineRun(features=tuple(batches), seeds=tuple(int(s) for s in seeds), alphas=alphas, alpha=alpha,
+                       splits=tuple(s.to_json() for s in split_list), methods=rows)
 
 
-def add_rows(results: dict, key: str, name: str, group: str, per_seed: Sequence[dict]) -> dict:
-    """Add another detector's per-seed results (``seen_auc``, ``unseen_auc``, optional ``cp``
-    as produced by :func:`evaluate_method`) to the table, e.g. SAFE-MLP/LSTM."""
-    results["methods"][key] = {
-        "name": name, "group": group, "needs_samples": False, "applies": True, "per_seed": list(per_seed),
-        **summarize(per_seed),
-    }
-    return results
+def add_rows(results: BaselineRun, key: str, name: str, group: str, per_seed: Sequence[SeedResult]) -> BaselineRun:
+    """``results`` with another detector's per-seed results as one more row (e.g. SAFE-MLP/LSTM)."""
+    row = MethodResult.of(name, key, group, per_seed, results.alpha)
+    return dataclasses.replace(results, methods={**results.methods, key: row})
 
 
-def report_rows(results: dict, alpha: float = DEFAULT_ALPHA) -> dict[str, dict]:
-    """The baselines as extra rows for :func:`safe_jax.report.write_report`: per method name,
-    ``summary`` with ``auc_seen`` / ``auc_unseen`` and ``cp_unseen_<m>@<α>`` (mean ± std over
-    seeds; empty = "–"), and ``cp_unseen_curve`` (bal-acc / T-det per α, mean over seeds)."""
-    empty = metrics.mean_std([])
-    rows = {}
-    for key, r in results["methods"].items():
-        summary = {"auc_seen": r.get("seen", empty), "auc_unseen": r.get("unseen", empty)}
-        row = {"key": key, "group": r["group"], "applies": r["applies"], "summary": summary}
-        cps = [p["cp"] for p in r.get("per_seed", []) if p.get("cp")]
-        if cps:
-            ai = int(np.argmin(np.abs(np.asarray(cps[0]["alphas"]) - alpha)))
-            a = cps[0]["alphas"][ai]
-            for m in ("tpr", "tnr", "bal_acc", "t_det"):
-                summary[f"cp_unseen_{m}@{a:g}"] = metrics.mean_std([c[m][ai] for c in cps])
-            row["cp_unseen_curve"] = {"alphas": r["cp"]["alphas"], "t_det": r["cp"]["t_det"], "bal_acc": r["cp"]["bal_acc"]}
-        if not r["applies"]:
-            row["reason"] = r["reason"]
-        else:
-            row["per_seed"] = [{k: p[k] for k in ("seed", "config", "seen_auc", "unseen_auc")} for p in r["per_seed"]]
-        rows[r["name"]] = row
-    return rows
+def report_rows(results: BaselineRun, alpha: float = DEFAULT_ALPHA) -> dict[str, MethodResult]:
+    """The baselines as extra rows for :func:`safe_jax.report.write_report`, by method name,
+    summarised at ``alpha`` (KeyError if ``alpha`` was not calibrated: pass it to
+    :func:`run_baselines`)."""
+    conformal.alpha_index(results.alphas, alpha)
+    return {r.name: r.at_alpha(alpha) for r in results.methods.values()}
 
 
 # ----------------------------------------------------------------------------- reporting
 
 
-def _pm(ms: dict) -> str:
-    if ms is None or ms.get("n", 0) == 0 or not math.isfinite(ms["mean"]):
+def _pm(ms: MeanStd) -> str:
+    if ms.empty:
         return NOT_APPLICABLE
-    return f"{100 * ms['mean']:.2f} ± {100 * ms['std']:.2f}"
+    return f"{100 * ms.mean:.2f} ± {100 * ms.std:.2f}"
 
 
-def format_table(results: dict) -> str:
+def format_table(results: BaselineRun) -> str:
     """Markdown in the layout of Table 1: ROC-AUC × 100, mean ± std over seeds; the best mean
     of each column in bold; inapplicable methods as "–" with the reason below the table."""
-    rows = list(results["methods"].values())
+    rows = list(results.methods.values())
+
+    def cell(r: MethodResult, col: str) -> MeanStd:
+        return getattr(r.summary, col)
+
     best = {}
-    for col in ("seen", "unseen"):
-        vals = [r[col]["mean"] for r in rows if r.get("applies") and math.isfinite(r[col]["mean"])]
+    for col in ("auc_seen", "auc_unseen"):
+        vals = [cell(r, col).mean for r in rows if r.applies and not cell(r, col).empty]
         best[col] = max(vals) if vals else None
     lines = [
-        f"ROC-AUC (×100) of max_(t<T_task) s_t, mean ± std over seeds {results.get('seeds')}; "
+        f"ROC-AUC (×100) of max_(t<T_task) s_t, mean ± std over seeds {list(results.seeds)}; "
         "config selected on eval-seen.",
         "",
         "| Group | Method | Seen | Unseen |",
@@ -260,19 +246,19 @@ def format_table(results: dict) -> str:
     ]
     notes, last_group = [], None
     for r in rows:
-        group = r["group"] if r["group"] != last_group else ""
-        last_group = r["group"]
+        group = r.group if r.group != last_group else ""
+        last_group = r.group
         cells = []
-        for col in ("seen", "unseen"):
-            if not r.get("applies"):
+        for col in ("auc_seen", "auc_unseen"):
+            if not r.applies:
                 cells.append(NOT_APPLICABLE)
                 continue
-            s = _pm(r[col])
-            cells.append(f"**{s}**" if best[col] is not None and r[col]["mean"] == best[col] else s)
-        name = r["name"] + (" †" if r.get("needs_samples") else "")
+            s = _pm(cell(r, col))
+            cells.append(f"**{s}**" if best[col] is not None and cell(r, col).mean == best[col] else s)
+        name = r.name + (" †" if r.needs_samples else "")
         lines.append(f"| {group} | {name} | {cells[0]} | {cells[1]} |")
-        if not r.get("applies"):
-            notes.append(f"- {r['name']}: {r.get('reason', 'not applicable')}")
+        if not r.applies:
+            notes.append(f"- {r.name}: {r.reason}")
     lines.append("")
     lines.append("† needs K sampled action chunks per policy call.")
     if notes:
@@ -280,7 +266,7 @@ def format_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_cp_curves(results: dict, path: str | Path, title: str = "eval-unseen, functional CP over α") -> Path:
+def plot_cp_curves(results: BaselineRun, path: str | Path, title: str = "eval-unseen, functional CP over α") -> Path:
     """bal-acc vs T-det (mean over seeds, one point per α) for every method on one PNG;
     methods that need sampled chunks in gray, as in the paper."""
     import matplotlib
@@ -289,19 +275,16 @@ def plot_cp_curves(results: dict, path: str | Path, title: str = "eval-unseen, f
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 5))
-    colored = [r for r in results["methods"].values() if r.get("cp") and not r.get("needs_samples")]
-    cmap = plt.get_cmap("tab20", max(len(colored), 1))
+    curves = {r.name: (r, c[0]) for r in results.methods.values() if (c := r.cp_unseen_curve()) is not None}
+    cmap = plt.get_cmap("tab20", max(sum(not r.needs_samples for r, _ in curves.values()), 1))
     ci = 0
-    for r in results["methods"].values():
-        cp = r.get("cp")
-        if not cp:
-            continue
-        if r.get("needs_samples"):
+    for name, (r, cp) in curves.items():
+        if r.needs_samples:
             kw = {"color": "0.6", "linestyle": "--"}
         else:
             kw = {"color": cmap(ci)}
             ci += 1
-        ax.plot(cp["t_det"], cp["bal_acc"], marker="o", markersize=3, label=r["name"], **kw)
+        ax.plot(cp.t_det, cp.bal_acc, marker="o", markersize=3, label=name, **kw)
     ax.set_xlabel("T-det (relative detection time, lower is earlier)")
     ax.set_ylabel("balanced accuracy")
     ax.set_title(title)
@@ -318,9 +301,9 @@ def plot_cp_curves(results: dict, path: str | Path, title: str = "eval-unseen, f
 def _jsonable(o):
     if isinstance(o, dict):
         return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
+    if isinstance(o, list | tuple):
         return [_jsonable(v) for v in o]
-    if isinstance(o, (np.floating, float)):
+    if isinstance(o, np.floating | float):
         f = float(o)
         return f if math.isfinite(f) else None
     if isinstance(o, np.integer):
@@ -332,12 +315,12 @@ def _jsonable(o):
     return o
 
 
-def save_report(results: dict, out_dir: str | Path) -> dict[str, Path]:
+def save_report(results: BaselineRun, out_dir: str | Path) -> dict[str, Path]:
     """``results.json`` (NaN as null), ``table.md`` and ``cp_curves.png`` under ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"json": out / "results.json", "table": out / "table.md", "plot": out / "cp_curves.png"}
-    paths["json"].write_text(json.dumps(_jsonable(results), indent=1, allow_nan=False))
+    paths["json"].write_text(json.dumps(_jsonable(results.to_json()), indent=1, allow_nan=False))
     paths["table"].write_text(format_table(results))
     plot_cp_curves(results, paths["plot"])
     return paths
