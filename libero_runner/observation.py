@@ -1,12 +1,17 @@
-"""robosuite observation -> the request openpi's LIBERO policies expect (openpi's example protocol)."""
+"""robosuite observation -> the request openpi's LIBERO policies expect (openpi's example protocol).
+
+Images go through ``openpi_client.image_tools`` (``resize_with_pad``, ``convert_to_uint8``), the
+functions openpi's own LIBERO client uses, so a policy sees exactly the pixels it would see there.
+"""
 
 from __future__ import annotations
 
+from jaxtyping import Float, UInt8
 import numpy as np
-from PIL import Image
+from openpi_client import image_tools
 
 
-def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
+def quat_to_axis_angle(quat: Float[np.ndarray, "4"]) -> Float[np.ndarray, "3"]:  # noqa: UP037
     """Unit quaternion (x, y, z, w), robosuite's order -> axis * angle (3,)."""
     q = np.asarray(quat, dtype=np.float64)
     w = float(np.clip(q[3], -1.0, 1.0))
@@ -16,37 +21,17 @@ def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
     return q[:3] * (2.0 * np.arccos(w)) / s
 
 
-def resize_with_pad(img: np.ndarray, size: int) -> np.ndarray:
-    """Fit ``img`` [h, w, 3] into size x size keeping its aspect ratio, zero-padding the rest
-    (bilinear, like tf.image.resize_with_pad, which openpi's clients replicate with PIL)."""
-    h, w = img.shape[:2]
-    if (h, w) == (size, size):
-        return img
-    ratio = max(w / size, h / size)
-    rh, rw = int(h / ratio), int(w / ratio)
-    resized = np.asarray(Image.fromarray(img).resize((rw, rh), resample=Image.BILINEAR))
-    out = np.zeros((size, size, img.shape[2]), dtype=resized.dtype)
-    top, left = max(0, (size - rh) // 2), max(0, (size - rw) // 2)
-    out[top : top + rh, left : left + rw] = resized
-    return out
-
-
-def to_uint8(img: np.ndarray) -> np.ndarray:
-    if np.issubdtype(img.dtype, np.floating):
-        return (255 * img).astype(np.uint8)
-    return img.astype(np.uint8, copy=False)
-
-
-def camera_image(obs: dict, camera: str, size: int) -> np.ndarray:
+def camera_image(obs: dict, camera: str, size: int) -> UInt8[np.ndarray, "s s 3"]:  # noqa: F722
+    """The frame of ``camera`` as openpi's LIBERO client sends it: rotated 180°, letterboxed to size²."""
     key = f"{camera}_image"
     if key not in obs:
         raise KeyError(f"observation has no frame {key!r}: this step was not rendered")
     # robosuite's OpenGL frames are upside down and mirrored; openpi rotates them by 180 degrees.
     img = np.ascontiguousarray(obs[key][::-1, ::-1])
-    return to_uint8(resize_with_pad(img, size))
+    return image_tools.convert_to_uint8(image_tools.resize_with_pad(img, size, size))
 
 
-def robot_state(obs: dict) -> np.ndarray:
+def robot_state(obs: dict) -> Float[np.ndarray, "8"]:  # noqa: UP037
     """8-D: end-effector position (3), orientation as axis-angle (3), gripper joint positions (2)."""
     return np.concatenate(
         [obs["robot0_eef_pos"], quat_to_axis_angle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"]]

@@ -3,15 +3,16 @@
 
 from __future__ import annotations
 
-import dataclasses
 import errno
+import hashlib
 import json
 import os
+from pathlib import Path
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ import pytest
 from libero_runner import cli
 from libero_runner.collect import CollectArgs, CollectError, collect, plan_work, split_work
 from libero_runner.fake_sim import FakeEnv
-from libero_runner.observation import quat_to_axis_angle, resize_with_pad
+from libero_runner.observation import camera_image, quat_to_axis_angle
 from libero_runner.policies import PolicyError, PolicySpec, PolicyUnreachable, RandomPolicy, WebsocketPolicy
 from libero_runner.suites import SuiteError, parse_range
 from safe_jax import store
@@ -29,8 +30,8 @@ FEATURE = "feature/" + RandomPolicy.FEATURE
 
 
 def fake_args(out, **kw) -> CollectArgs:
-    base = dict(out=Path(out), suite="fake", sim="fake", policy=PolicySpec(url="random"), episodes_per_task=4,
-                quiet=True)
+    base = {"out": Path(out), "suite": "fake", "sim": "fake", "policy": PolicySpec(url="random"),
+            "episodes_per_task": 4, "quiet": True}
     base.update(kw)
     return CollectArgs(**base)
 
@@ -105,13 +106,22 @@ def test_split_work_is_contiguous_balanced_and_complete(tmp_path):
     assert [it for s in shards for it in s] == items
 
 
-def test_resize_with_pad_matches_openpi_client_and_pads_with_zeros():
-    image_tools = pytest.importorskip("openpi_client.image_tools")
-    rng = np.random.default_rng(0)
-    img = rng.integers(0, 256, (120, 200, 3), dtype=np.uint8)
-    ours = resize_with_pad(img, 224)
-    np.testing.assert_array_equal(ours, image_tools.resize_with_pad(img, 224, 224))
-    assert ours.shape == (224, 224, 3) and ours[:40].max() == 0  # letterboxed: 200x120 -> 224x134
+# sha256 of camera_image's pixels for these seeded frames, recorded with the collector's own resize
+# (before it used openpi_client's): a change here makes new stores incomparable with old ones
+CAMERA_DIGESTS = {
+    (256, 256, 3): "c057f68c2f7fcb5737c1b6c157c21f350f8b32a613f17bd548f79e24544a7a6e",  # LIBERO's camera size
+    (120, 200, 3): "356180dae685f098c138a37d6751ef07ae0d28de697200561264ed0287b047f8",  # letterboxed
+}
+
+
+@pytest.mark.parametrize("shape", sorted(CAMERA_DIGESTS))
+def test_camera_image_pixels_are_those_stores_were_collected_with(shape):
+    img = np.random.default_rng(0).integers(0, 256, shape, dtype=np.uint8)
+    out = camera_image({"agentview_image": img}, "agentview", 224)
+    assert out.shape == (224, 224, 3) and out.dtype == np.uint8
+    assert hashlib.sha256(out.tobytes()).hexdigest() == CAMERA_DIGESTS[shape]
+    if shape == (120, 200, 3):  # 200x120 -> 224x134, centred: 45 rows of zeros above and below
+        assert out[:45].max() == 0 and out[-45:].max() == 0 and out[45:-45].max() > 0
 
 
 def test_quat_to_axis_angle_known_rotations():
@@ -139,7 +149,7 @@ def test_collect_writes_loadable_episodes_with_the_openpi_schedule(tmp_path):
     assert batch.num == 6 and batch.dim == 12
     assert set(batch.labels.tolist()) == {0, 1}  # the fake goal is reachable on some init states
     # the first query comes after the 10 wait steps, then every replan_steps=5 steps
-    for row, n in zip(batch.env_steps, batch.lengths):
+    for row, n in zip(batch.env_steps, batch.lengths, strict=True):
         np.testing.assert_array_equal(row[:n], 10 + 5 * np.arange(n))
     req = seen[0]
     assert req["observation/image"].shape == (224, 224, 3) and req["observation/image"].dtype == np.uint8
@@ -249,7 +259,7 @@ def test_missing_feature_in_a_reply_marks_the_episode_not_silently_shorter(tmp_p
 
 def test_a_feature_the_server_announced_but_never_sent_marks_the_episode(tmp_path):
     class Announces(RandomPolicy):
-        metadata = {"safe/features": ["pi0/pre_velocity:hori=mean,diff=last"]}
+        metadata: ClassVar[dict] = {"safe/features": ["pi0/pre_velocity:hori=mean,diff=last"]}
 
     collect(fake_args(tmp_path, tasks="0", episodes="0", max_steps=10), policy=Announces())
     (rec,) = store.read_manifest(tmp_path)
