@@ -38,7 +38,8 @@ class TrainingSet:
 
     def batch(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         out = {k: v[idx] for k, v in self.images.items()}
-        out.update(state=self.state[idx], tokens=self.tokens[idx], token_mask=self.token_mask[idx], actions=self.actions[idx])
+        out.update(state=self.state[idx], tokens=self.tokens[idx], token_mask=self.token_mask[idx],
+                   actions=self.actions[idx])
         return out
 
 

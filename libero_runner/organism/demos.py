@@ -111,7 +111,9 @@ def record_demo(
         log.exception("demo failed")
     n = len(executed)
     T = len(env_steps)
-    arrays: dict[str, np.ndarray] = {"env_step": np.asarray(env_steps, np.int32), "state": np.asarray(states, np.float32)}
+    arrays: dict[str, np.ndarray] = {
+        "env_step": np.asarray(env_steps, np.int32), "state": np.asarray(states, np.float32)
+    }
     if T and n:
         arrays["actions"] = _pad_blocks(executed, T, p.record_every)
         arrays["expert_actions"] = _pad_blocks(clean, T, p.record_every)

@@ -29,6 +29,7 @@ import dataclasses
 import enum
 import functools
 
+from jaxtyping import Float
 import numpy as np
 
 from safe_jax.errors import SafeJaxError
@@ -36,7 +37,6 @@ from safe_jax.errors import SafeJaxError
 POS_SCALE = 0.05  # metres per unit of OSC_POSE position action
 ROT_SCALE = 0.5  # radians per unit of OSC_POSE rotation action
 GRIP_SITE = "gripper0_grip_site"  # the frame robosuite's OSC controls (robot0_eef_pos)
-FINGER_JOINTS = ("gripper0_finger_joint1", "gripper0_finger_joint2")
 FINGER_BODIES = ("gripper0_leftfinger", "gripper0_rightfinger")
 # In the grip site's frame (robosuite's Panda gripper) the fingers close along local x and the
 # gripper points along local z; "yaw 0" is the home pose, closing along world y and pointing down.
@@ -115,14 +115,14 @@ def pick_place_goal(bddl_file: str) -> PickPlaceGoal:
 # ----------------------------------------------------------------------------- geometry
 
 
-def grip_target(yaw: float) -> np.ndarray:
+def grip_target(yaw: float) -> Float[np.ndarray, "3 3"]:  # noqa: F722
     """Grip-site rotation pointing straight down, fingers closing along world (-sin yaw, cos yaw, 0)."""
     close = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
     down = np.array([0.0, 0.0, -1.0])
     return np.stack([close, np.cross(down, close), down], 1)
 
 
-def rotation_to_axis_angle(R: np.ndarray) -> np.ndarray:
+def rotation_to_axis_angle(R: Float[np.ndarray, "3 3"]) -> Float[np.ndarray, "3"]:  # noqa: F722, UP037
     """Rotation matrix -> axis * angle, robust near 0 and near pi."""
     cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
     angle = float(np.arccos(cos))
@@ -147,7 +147,7 @@ def _body_subtree(model, root: int) -> np.ndarray:
     return inside
 
 
-def collision_points(sim, root_body: str) -> np.ndarray:
+def collision_points(sim, root_body: str) -> Float[np.ndarray, "n 3"]:  # noqa: F722
     """World-frame corners [n, 3] of the local bounding boxes of the body tree's collision geoms
     (a tight, orientation-aware hull of the object, cheap to recompute every step)."""
     m, d = sim.model, sim.data
@@ -172,7 +172,9 @@ class GraspPlan:
     top: float
 
 
-def plan_grasp(points: np.ndarray, current_yaw: float = 0.0, n_angles: int = 90, tie_m: float = 0.002) -> GraspPlan:
+def plan_grasp(
+    points: Float[np.ndarray, "n 3"], current_yaw: float = 0.0, n_angles: int = 90, tie_m: float = 0.002  # noqa: F722
+) -> GraspPlan:
     """Choose the closing direction as the narrowest horizontal width of the object's hull.
     Directions within ``tie_m`` of the narrowest are equivalent; the one needing least wrist
     rotation from ``current_yaw`` wins (round objects then need no rotation at all)."""
@@ -201,9 +203,9 @@ class PickPlaceExpert:
     """Call :meth:`reset` after every ``env.reset`` (LIBERO rebuilds the simulator on reset),
     then :meth:`act` once per step with the current ``env.sim``."""
 
-    def __init__(self, bddl_file: str, config: ExpertConfig = ExpertConfig(), *, seed: int = 0):
+    def __init__(self, bddl_file: str, config: ExpertConfig | None = None, *, seed: int = 0):
         self.goal = pick_place_goal(bddl_file)
-        self.config = config
+        self.config = ExpertConfig() if config is None else config
         self._rng = np.random.default_rng(seed)
         self.phase = Phase.APPROACH
         self.phase_steps = 0
@@ -261,7 +263,7 @@ class PickPlaceExpert:
         self.phase_steps = 0
         self._heights = []
 
-    def act(self, sim) -> np.ndarray:
+    def act(self, sim) -> Float[np.ndarray, "7"]:  # noqa: UP037
         """The clean expert action for the current state (noise, if configured, is added by
         :meth:`noisy`)."""
         c = self.config
@@ -352,7 +354,7 @@ class PickPlaceExpert:
         lifted_obj = bottom - self._bottom_at_grasp
         return lifted_hand > 0.04 and lifted_obj < lifted_hand - 0.05
 
-    def noisy(self, action: np.ndarray) -> np.ndarray:
+    def noisy(self, action: Float[np.ndarray, "7"]) -> Float[np.ndarray, "7"]:  # noqa: UP037
         """``action`` with the configured Gaussian noise on the arm dimensions (the gripper
         command is left alone: a flipped gripper sign is not a small perturbation)."""
         if self.config.noise_std <= 0:

@@ -9,7 +9,6 @@ into a training sample exactly as a live request is turned into a model input.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import flax.nnx as nnx
@@ -24,8 +23,6 @@ from openpi.shared import normalize as _normalize
 
 from openpi_hooks.local_tokenizer import LocalPaligemmaTokenizer
 from openpi_hooks.siglip_variant import SiglipVariantPi0
-
-LIBERO_ACTION_DIM = 7  # what the env executes; the model's action_dim pads it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,13 +48,6 @@ class ModelSpec:
             max_token_len=self.max_token_len,
             dtype=self.dtype,
         )
-
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, text: str) -> ModelSpec:
-        return cls(**json.loads(text))
 
 
 def make_model(spec: ModelSpec, seed: int = 0) -> _pi0.Pi0:

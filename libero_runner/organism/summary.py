@@ -32,7 +32,9 @@ def count_by_task(records: Iterable[dict]) -> list[TaskCount]:
     """One :class:`TaskCount` per task id (sorted); errored episodes count only as errors."""
     acc: dict[int, dict] = {}
     for r in records:
-        c = acc.setdefault(int(r["task_id"]), {"instruction": r.get("instruction", ""), "n": 0, "s": 0, "e": 0, "steps": []})
+        c = acc.setdefault(
+            int(r["task_id"]), {"instruction": r.get("instruction", ""), "n": 0, "s": 0, "e": 0, "steps": []}
+        )
         if r.get("error"):
             c["e"] += 1
             continue
@@ -54,7 +56,8 @@ def count_stores(stores: Sequence[str | Path]) -> list[TaskCount]:
 def markdown(counts: Sequence[TaskCount], *, seen: Iterable[int], title: str) -> str:
     """A per-task table with one total row per group (tasks the policy trained on / not)."""
     seen = set(seen)
-    lines = [f"**{title}**", "", "| task | instruction | group | successes / episodes | rate |", "|---|---|---|---|---|"]
+    lines = [f"**{title}**", "", "| task | instruction | group | successes / episodes | rate |",
+             "|---|---|---|---|---|"]
     for c in counts:
         group = "seen" if c.task_id in seen else "unseen"
         err = f" ({c.errors} env errors)" if c.errors else ""

@@ -65,7 +65,9 @@ def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
     schedule = optax.warmup_cosine_decay_schedule(
         0.0, cfg.peak_lr, cfg.warmup_steps, max(cfg.num_steps, cfg.warmup_steps + 1), cfg.peak_lr * cfg.end_lr_fraction
     )
-    return optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adamw(schedule, b2=0.95, weight_decay=cfg.weight_decay))
+    return optax.chain(
+        optax.clip_by_global_norm(cfg.clip_norm), optax.adamw(schedule, b2=0.95, weight_decay=cfg.weight_decay)
+    )
 
 
 def to_observation(batch: dict):
@@ -77,7 +79,9 @@ def to_observation(batch: dict):
     images = {k: batch[k].astype(jnp.float32) / 127.5 - 1.0 for k in _dataset.IMAGE_KEYS}
     images["right_wrist_0_rgb"] = jnp.zeros(base.shape, jnp.float32)
     B = base.shape[0]
-    masks = {"base_0_rgb": jnp.ones(B, bool), "left_wrist_0_rgb": jnp.ones(B, bool), "right_wrist_0_rgb": jnp.zeros(B, bool)}
+    masks = {
+        "base_0_rgb": jnp.ones(B, bool), "left_wrist_0_rgb": jnp.ones(B, bool), "right_wrist_0_rgb": jnp.zeros(B, bool)
+    }
     return _model.Observation(
         images=images, image_masks=masks, state=batch["state"],
         tokenized_prompt=batch["tokens"], tokenized_prompt_mask=batch["token_mask"],
@@ -173,7 +177,9 @@ def _save(mngr, step: int, params, frozen, opt_state) -> None:
         step,
         args=ocp.args.Composite(
             params=ocp.args.PyTreeSave({"params": full.to_pure_dict()}),
-            train_state=ocp.args.PyTreeSave({"step": np.int64(step), "opt": {f"{i:05d}": x for i, x in enumerate(leaves)}}),
+            train_state=ocp.args.PyTreeSave(
+                {"step": np.int64(step), "opt": {f"{i:05d}": x for i, x in enumerate(leaves)}}
+            ),
         ),
     )
     mngr.wait_until_finished()
@@ -251,15 +257,19 @@ def train(
     store: Path,
     out: Path,
     tasks: tuple[int, ...] | None,
-    spec: _model_lib.ModelSpec = _model_lib.ModelSpec(),
-    optim: OptimConfig = OptimConfig(),
+    spec: _model_lib.ModelSpec | None = None,
+    optim: OptimConfig | None = None,
     suite: str = "libero_object",
     save_every: int = 250,
     log_every: int = 25,
     progress: bool = True,
     should_stop=lambda: False,
 ) -> TrainResult:
-    """Train (or resume training) into ``out``; returns the losses of the steps run now."""
+    """Train (or resume training) into ``out``; returns the losses of the steps run now.
+
+    ``spec`` / ``optim`` default to ``ModelSpec()`` / ``OptimConfig()``."""
+    spec = _model_lib.ModelSpec() if spec is None else spec
+    optim = OptimConfig() if optim is None else optim
     out = Path(out)
     record = {"model": dataclasses.asdict(spec), "optim": dataclasses.asdict(optim), "suite": suite,
               "tasks": None if tasks is None else sorted(tasks), "store": str(Path(store).resolve())}
@@ -270,11 +280,13 @@ def train(
             k == "optim" and {**old[k], "num_steps": 0} == {**record[k], "num_steps": 0})
         diff = sorted(k for k in set(old) | set(record) if k != "store" and not same(k))
         if diff:
-            raise TrainError(f"{out} holds a run with a different {', '.join(diff)}; use a new --out (or the same settings to resume)")
+            raise TrainError(f"{out} holds a run with a different {', '.join(diff)}; "
+                             "use a new --out (or the same settings to resume)")
     t0 = time.perf_counter()
     data = _dataset.load_training_set(store, spec, tasks=tasks,
                                       norm_stats=_maybe_norm_stats(out, suite))
-    log.info("training set: %d samples from %d demos (%.1f s)", len(data), len(data.episode_keys), time.perf_counter() - t0)
+    log.info("training set: %d samples from %d demos (%.1f s)", len(data), len(data.episode_keys),
+             time.perf_counter() - t0)
     out.mkdir(parents=True, exist_ok=True)
     _model_lib.save_norm_stats(out / "assets" / suite, data.norm_stats)
     if not (out / "assets" / TOKENIZER_FILE).exists():  # the samples above were tokenised with it
@@ -311,7 +323,8 @@ def train(
                 idx = np.random.default_rng([optim.seed, step]).integers(0, len(data), optim.batch_size)
                 batch = jax.tree.map(jnp.asarray, data.batch(idx))
                 ts = time.perf_counter()
-                params, opt_state, loss, gnorm = step_fn(params, opt_state, frozen, batch, jax.random.fold_in(base_key, step))
+                rng = jax.random.fold_in(base_key, step)
+                params, opt_state, loss, gnorm = step_fn(params, opt_state, frozen, batch, rng)
                 loss = float(loss)  # waits for the step
                 times.append(time.perf_counter() - ts)
                 losses.append(loss)
@@ -322,7 +335,8 @@ def train(
                 if step % log_every == 0 or step == optim.num_steps:
                     recent = losses[-log_every:]
                     log.info("step %d/%d loss %.4f (mean of last %d) grad-norm %.3f %.2f s/step",
-                             step, optim.num_steps, float(np.mean(recent)), len(recent), float(gnorm), float(np.median(times[-log_every:])))
+                             step, optim.num_steps, float(np.mean(recent)), len(recent), float(gnorm),
+                             float(np.median(times[-log_every:])))
                 if step % save_every == 0 or step == optim.num_steps:
                     _save(mngr, step, params, frozen, opt_state)
     finally:
