@@ -3,8 +3,8 @@
 openpi's websocket protocol sends a metadata dict on connect, then one observation dict per
 request and one reply dict per answer (msgpack-numpy). safe-jax adds namespaced keys to all three;
 an unmodified ``openpi_client`` passes them through. This module is the one place those keys are
-spelled: the monitored server (``openpi_hooks.policy``), the collector (``libero_runner``) and any
-client import the constants below. It is pure Python (no numpy, no openpi).
+spelled: the monitored policy server, the LIBERO collector and any client import the constants
+below (the core names no package above it). It is pure Python (no numpy, no openpi).
 
 Each key is declared once, by one ``_declare(...)`` call that gives its direction, its value type
 and its meaning, and, for a reply key the collector keeps, the episode array it is stored as
