@@ -10,18 +10,19 @@ policy client, on contiguous slices of the work (few env rebuilds: an env is per
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+import contextlib
 import dataclasses
 import datetime
 import logging
 import os
+from pathlib import Path
 import platform
 import queue as queue_lib
 import signal
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -30,8 +31,8 @@ from libero_runner import suites
 from libero_runner.policies import PolicySpec, PolicyUnreachable, make_policy
 from libero_runner.rollout import EpisodeResult, Protocol, run_episode
 from safe_jax import wire
-from safe_jax.store import RolloutWriter, StoreError, episode_key, read_manifest
 from safe_jax.errors import SafeJaxError
+from safe_jax.store import RolloutWriter, StoreError, episode_key, read_manifest
 
 # One line per finished episode, for background runs that log to a file instead of a bar.
 log = logging.getLogger(__name__)
@@ -51,7 +52,7 @@ class CollectArgs:
     """Rollout store directory (created; an existing store is resumed)."""
     suite: str = "libero_10"
     """libero_spatial | libero_object | libero_goal | libero_10 | libero_90."""
-    policy: PolicySpec = PolicySpec()
+    policy: PolicySpec = dataclasses.field(default_factory=PolicySpec)
     episodes_per_task: int = 50
     """Episodes per task, each from one of the task's fixed initial states (openpi: 50)."""
     tasks: str | None = None
@@ -354,10 +355,8 @@ def episode_seed(task_id: int, episode: int) -> int:
 
 
 def _close_quietly(env) -> None:
-    try:
+    with contextlib.suppress(Exception):  # a broken env may fail to free its GL context too; the episode is stored
         env.close()
-    except Exception:  # a broken env may fail to free its GL context too; the episode is already recorded
-        pass
 
 
 # ----------------------------------------------------------------------------- progress
@@ -509,7 +508,7 @@ def _collect_parallel(args: CollectArgs, shards: list[list[WorkItem]], write) ->
                         raise CollectError(
                             f"worker {w} died (exit code {procs[w].exitcode}, e.g. out of memory); "
                             "finished episodes are stored, rerun to resume"
-                        )
+                        ) from None
                 continue
             if kind == "episode":
                 write(wid, a, b)

@@ -10,10 +10,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
-import time
 from pathlib import Path
+import time
 from typing import Annotated, Any, Protocol
 
 import numpy as np
@@ -203,10 +204,8 @@ class WebsocketPolicy:
     def close(self) -> None:
         ws, self._ws = self._ws, None
         if ws is not None:
-            try:
+            with contextlib.suppress(Exception):
                 ws.close()
-            except Exception:
-                pass
 
 
 # ----------------------------------------------------------------------------- stand-ins

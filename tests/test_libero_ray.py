@@ -67,7 +67,7 @@ def test_worker_env_is_the_drivers_rendering_and_jax_setup():
 # ----------------------------------------------------------------------------- same store
 
 
-def test_ray_store_equals_the_local_collectors(tmp_path, ray_cluster, monkeypatch):
+def test_ray_store_equals_the_local_collectors(tmp_path, ray_cluster, monkeypatch, caplog):
     local, remote, seen = tmp_path / "local", tmp_path / "ray", tmp_path / "seen"
     seen.mkdir()
     s = collect(fake_args(local, episodes_per_task=3))
@@ -78,7 +78,8 @@ def test_ray_store_equals_the_local_collectors(tmp_path, ray_cluster, monkeypatc
         return FakeEnv(task)
 
     monkeypatch.setenv("MUJOCO_GL", "osmesa")  # the Ray instance was started with egl: this must reach the workers
-    s = collect(ray_args(remote, episodes_per_task=3), env_factory=factory)
+    with caplog.at_level("INFO", logger="libero_runner.collect"):
+        s = collect(ray_args(remote, episodes_per_task=3), env_factory=factory)
     assert (s.written, s.errors, s.retried, s.skipped) == (9, 0, 0, 0)
     assert_same_store(remote, local)
     assert_store_clean(remote)
@@ -89,8 +90,22 @@ def test_ray_store_equals_the_local_collectors(tmp_path, ray_cluster, monkeypatc
     assert {p.read_text() for p in seen.iterdir()} == {"osmesa"}
     assert all(r["attempts"] == 1 and r["policy_server"] == "random" and r["worker"].startswith("ray worker ")
                for r in recs)
+    lines = [r.getMessage() for r in caplog.records if r.name == "libero_runner.collect"]
+    assert len(lines) == 9 and all(ln.startswith("ray worker ") and "episodes/h" in ln for ln in lines)
+    assert "9/9 done" in lines[-1]  # the running count and success rate, as locally
     s = collect(ray_args(remote, episodes_per_task=3))  # a rerun finds everything on disk
     assert (s.written, s.skipped) == (0, 9)
+
+
+def test_an_unreachable_policy_server_stops_the_ray_collection_with_one_line(tmp_path, ray_cluster):
+    from libero_runner.collect import CollectError
+
+    spec = PolicySpec(url="ws://127.0.0.1:9", connect_attempts=1, connect_timeout_s=1.0)
+    with pytest.raises(CollectError, match=r"^could not connect to the policy server at ws://127.0.0.1:9 after 1"):
+        collect(ray_args(tmp_path, policy=spec))
+    assert store.read_manifest(tmp_path) == []
+    with pytest.raises(ValueError, match="'nohost' is not host:port"):
+        collect(ray_args(tmp_path, policy=PolicySpec(servers="127.0.0.1:8000,nohost")))
 
 
 # ----------------------------------------------------------------------------- worker killed
@@ -222,6 +237,29 @@ def test_kill9_of_the_driver_then_rerun_equals_an_uninterrupted_run(tmp_path, ra
     assert (18, len(set(keys)), len(keys) - len(set(keys))) == (18, 18, 0)
     assert_same_store(out, ref)
     assert_store_clean(out)
+
+
+def test_ctrl_c_of_a_ray_collection_keeps_finished_episodes_and_resumes(tmp_path, ray_cluster):
+    out = tmp_path / "s"
+    cli = [*DRIVER_CLI, "--ray-address", ray_cluster, "--out", str(out)]
+    slow = [a if a != "0.02" else "0.1" for a in cli]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen([sys.executable, "-m", "libero_runner.cli", *slow], cwd=REPO, env=env, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    _wait_for_episodes(out, 2, proc, timeout=120)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "rerun the same command to resume" in err and "Traceback" not in err
+    n = len(store.read_manifest(out))
+    assert 2 <= n < 18
+    assert_store_clean(out)
+    r = subprocess.run([sys.executable, "-m", "libero_runner.cli", *cli], cwd=REPO, env=env, text=True,
+                       capture_output=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    keys = manifest_keys(out)
+    assert len(keys) == len(set(keys)) == 18
 
 
 # ----------------------------------------------------------------------------- policy servers
