@@ -7,20 +7,32 @@ Mirrors openpi's ``scripts/serve_policy.py`` (same policy sub-commands and flags
     safe-jax serve policy:tiny --policy.model pi0         # random-weight tiny model (tests, demos)
     python -m openpi_hooks.serve ...                      # the same without the safe-jax entry point
 
+Bad options (a port outside 0..65535, a host that does not resolve, an α outside (0, 1) or not
+calibrated in the detector, an unknown openpi config) are one-line errors before the policy loads.
+
 Without ``--detector`` the server runs in collection mode: it emits the configured features
 (``--features``) when a client asks (``safe/return_features``), and no score.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import dataclasses
 import enum
 import logging
-import socket
 from pathlib import Path
+import socket
+import sys
 from typing import Literal
 
 import tyro
+
+from safe_jax import checks
+from safe_jax.errors import ConfigError, SafeJaxError
+
+
+class ServeError(SafeJaxError, RuntimeError):
+    """The server cannot start (e.g. its port is taken)."""
 
 
 class EnvMode(enum.Enum):
@@ -87,13 +99,23 @@ class Args:
     """π0-FAST token entropy over the full vocabulary or only the FAST action tokens"""
     policy: Checkpoint | Default | Tiny = dataclasses.field(default_factory=Default)
 
+    def __post_init__(self):
+        checks.port(self.port)
+        checks.host(self.host)
+        if self.alpha is not None:
+            checks.alpha(self.alpha)  # calibrated in the detector: load_monitor checks, before the policy loads
+        checks.at_least(self.num_samples, 0, name="--num-samples")
+        if not self.sample_temperature >= 0:
+            raise ConfigError(f"--sample-temperature must be >= 0, got {self.sample_temperature}")
+
 
 def create_base_policy(args: Args):
     """The openpi ``Policy`` (transforms included) that the monitored policy wraps."""
     if isinstance(args.policy, Tiny):
         from openpi_hooks import tiny
 
-        return tiny.make_tiny_libero_policy(args.policy.model, seed=args.policy.seed, default_prompt=args.default_prompt)
+        return tiny.make_tiny_libero_policy(args.policy.model, seed=args.policy.seed,
+                                            default_prompt=args.default_prompt)
     from openpi.policies import policy_config
     from openpi.training import config as openpi_config
 
@@ -104,7 +126,7 @@ def create_base_policy(args: Args):
     try:
         cfg = openpi_config.get_config(name)
     except ValueError as e:
-        raise SystemExit(f"unknown openpi config {name!r}: {e}") from None
+        raise ConfigError(f"unknown openpi config {name!r}: {e}") from None
     return policy_config.create_trained_policy(cfg, ckpt, default_prompt=args.default_prompt)
 
 
@@ -115,7 +137,7 @@ def create_policy(args: Args):
     if args.detector is not None:
         from safe_jax.monitor import load_monitor
 
-        monitor = load_monitor(args.detector, alpha=args.alpha)
+        monitor = load_monitor(args.detector, alpha=args.alpha)  # an uncalibrated α: a CheckpointError, here
     return MonitoredPolicy(
         create_base_policy(args),
         monitor=monitor,
@@ -132,7 +154,10 @@ def serve(args: Args) -> None:
 
     policy = create_policy(args)
     logging.info("creating server (host: %s, ip: %s)", socket.gethostname(), _local_ip())
-    MonitoredPolicyServer(policy, host=args.host, port=args.port).serve_forever()
+    try:
+        MonitoredPolicyServer(policy, host=args.host, port=args.port).serve_forever()
+    except OSError as e:  # binding: the port is taken, or the address is not this machine's
+        raise ServeError(f"cannot serve on {args.host}:{args.port}: {e.strerror or e}") from e
 
 
 def _local_ip() -> str:
@@ -142,10 +167,20 @@ def _local_ip() -> str:
         return "unknown"
 
 
-def main(argv: list[str] | None = None) -> None:
+def run(argv: Sequence[str]) -> None:
+    """``safe-jax serve ...``: serves until stopped; raises the project's errors."""
+    args = tyro.cli(Args, args=list(argv), prog="safe-jax serve")
     logging.basicConfig(level=logging.INFO, force=True)
-    serve(tyro.cli(Args, args=argv))
+    serve(args)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m openpi_hooks.serve ...``: what ``safe-jax serve ...`` does (one-line errors, exit 1)."""
+    from openpi_hooks.commands import SERVE
+    from safe_jax import cli
+
+    return cli.entry(["serve", *(sys.argv[1:] if argv is None else argv)], commands={"serve": SERVE})
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -72,13 +72,15 @@ def test_uncalibrated_checkpoint_says_so(tmp_path):
 @pytest.fixture(scope="module")
 def small_store(tmp_path_factory):
     root = tmp_path_factory.mktemp("syn")
-    synthetic.write_store(root, synthetic.SyntheticConfig(episodes_per_task=16, dim=8, min_task_len=12, max_task_len=20))
+    cfg = synthetic.SyntheticConfig(episodes_per_task=16, dim=8, min_task_len=12, max_task_len=20)
+    synthetic.write_store(root, cfg)
     return root
 
 
 def test_cli_train_calibrate_evaluate(small_store, tmp_path):
     ck = tmp_path / "det"
-    cli.main(["train", "--store", str(small_store), "--out", str(ck), "--epochs", "40", "--lrs", "1e-3", "--l2s", "1e-2"])
+    cli.main(["train", "--store", str(small_store), "--out", str(ck), "--epochs", "40", "--lrs", "1e-3",
+              "--l2s", "1e-2"])
     det = checkpoint.load_detector(ck)
     assert det.feature_name == synthetic.FEATURE_NAME and det.bands.shape[0] == 50
     before = det.band().copy()
@@ -106,8 +108,14 @@ def test_cli_demo_writes_table_metrics_and_plots(small_store, tmp_path, capsys):
     assert "SAFE-MLP" in capsys.readouterr().out
 
 
-def test_cli_errors_are_clear(tmp_path):
+def test_cli_errors_are_clear(tmp_path, capsys):
+    # the Python API raises the project's errors; the console script prints them as one line, exit 1
     with pytest.raises(store.StoreError, match="not a rollout store"):
         cli.main(["train", "--store", str(tmp_path / "nope"), "--out", str(tmp_path / "x")])
-    with pytest.raises(SystemExit):
+    with pytest.raises(cli.CommandError, match="unknown command 'frobnicate'"):
         cli.main(["frobnicate"])
+    capsys.readouterr()
+    assert cli.entry(["train", "--store", str(tmp_path / "nope"), "--out", str(tmp_path / "x")]) == 1
+    err = capsys.readouterr().err
+    assert err == f"safe-jax train: error: {tmp_path / 'nope'} is not a rollout store (no 'episodes/' directory)\n"
+    assert not (tmp_path / "x").exists()

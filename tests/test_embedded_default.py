@@ -5,13 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from safe_jax import cli, splits
+from safe_jax import splits
+from safe_jax.commands import demo
 from safe_jax.store import load_rollouts, read_manifest
 
 
 @pytest.fixture(scope="module")
 def store():
-    p = cli.embedded_default()
+    p = demo.embedded_default()
     if p is None:
         pytest.fail("safe_jax/data/default_store is missing: `make demo` would fall back to synthetic data")
     return p
@@ -38,7 +39,7 @@ def test_every_split_can_calibrate_and_evaluate(store):
 
 
 def test_reports_name_the_embedded_data(store):
-    name = cli._describe_embedded(store)
+    name = demo.describe_embedded(store)
     assert name.startswith("embedded default: ") and "π0" in name
 
 

@@ -13,22 +13,30 @@ from its last checkpoint. Long stages are meant for the background::
     nohup safe-jax organism demos ... --log runs/organism/demos.log &
 
 ``--log`` writes one line per episode / logging interval to the file; the progress bar goes
-to stderr only when it is a terminal.
+to stderr only when it is a terminal. Each stage imports only what it needs (``summary`` no
+openpi; ``train``'s options come from the library's ``ModelSpec`` / ``OptimConfig``, see
+:mod:`libero_runner.organism.train_cli`). Errors follow :mod:`safe_jax.cli`'s convention.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import dataclasses
-import json
 import logging
+from pathlib import Path
 import signal
 import sys
 import time
-from collections.abc import Sequence
-from pathlib import Path
+
 import tyro
 
+from safe_jax import checks
+from safe_jax.commands import Command
+from safe_jax.errors import ConfigError, SafeJaxError
+
 log = logging.getLogger("organism")
+
+EXIT_INTERRUPTED = 130  # stopped by Ctrl-C / SIGTERM after saving: rerun the same command to resume
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +53,9 @@ class Expert:
     out: Path | None = None
     """store to keep the (image-less) episodes in, so a rerun resumes; default a temporary one"""
     log: Path | None = None
+
+    def __post_init__(self):
+        _check_noise_and_seed(self)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,29 +74,9 @@ class Demos:
     """observation every this many steps (openpi's replan_steps)"""
     log: Path | None = None
 
-
-@dataclasses.dataclass(frozen=True)
-class Train:
-    """Behaviour-clone the small π0 on the successful demos of the seen tasks."""
-
-    demos: Path
-    out: Path
-    tasks: str = "0-6"
-    """seen tasks: only their successful demos are used"""
-    suite: str = "libero_object"
-    siglip_variant: str = "mu/32"
-    action_horizon: int = 10
-    batch_size: int = 16
-    num_steps: int = 2000
-    peak_lr: float = 5e-4
-    warmup_steps: int = 100
-    weight_decay: float = 1e-4
-    augment: bool = False
-    train_embedding: bool = False
-    seed: int = 0
-    save_every: int = 250
-    log_every: int = 25
-    log: Path | None = None
+    def __post_init__(self):
+        _check_noise_and_seed(self)
+        checks.at_least(self.record_every, 1, name="--record-every")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,6 +104,13 @@ class Rollouts:
     quiet: bool = False
     log: Path | None = None
 
+    def __post_init__(self):
+        checks.at_least(self.episodes_per_task, 1, name="--episodes-per-task")
+        if self.max_steps is not None:
+            checks.at_least(self.max_steps, 1, name="--max-steps")
+        checks.seed(self.seed)
+        checks.seed(self.policy_seed, name="--policy-seed")
+
 
 @dataclasses.dataclass(frozen=True)
 class Summary:
@@ -126,6 +124,12 @@ class Summary:
     """markdown file to write (default: print only)"""
 
 
+def _check_noise_and_seed(args: Expert | Demos) -> None:
+    if not args.noise_std >= 0:
+        raise ConfigError(f"--noise-std must be >= 0, got {args.noise_std}")
+    checks.seed(args.seed)
+
+
 def run_summary(args: Summary) -> int:
     from libero_runner import suites
     from libero_runner.organism import summary as _summary
@@ -134,9 +138,10 @@ def run_summary(args: Summary) -> int:
     try:
         seen = suites.parse_range(args.seen, 10**6, "task")
         text = _summary.markdown(_summary.count_stores(args.stores), seen=seen, title=args.title)
-    except (StoreError, ValueError, suites.SuiteError) as e:
-        print(f"organism: error: {e}", file=sys.stderr)
-        return 1
+    except SafeJaxError:
+        raise
+    except ValueError as e:  # count_stores: an episode in two of the stores
+        raise StoreError(str(e)) from e
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
@@ -144,7 +149,7 @@ def run_summary(args: Summary) -> int:
     return 0
 
 
-def _setup_logging(path: Path | None) -> None:
+def setup_logging(path: Path | None) -> None:
     handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -154,11 +159,11 @@ def _setup_logging(path: Path | None) -> None:
         logging.getLogger(noisy).setLevel(logging.WARNING)  # orbax logs every file it renames
 
 
-def _show_bar() -> bool:
+def show_bar() -> bool:
     return sys.stderr.isatty()
 
 
-class _StopFlag:
+class StopFlag:
     """First Ctrl-C / SIGTERM: finish the current episode or step, save, exit; second: abort."""
 
     def __init__(self):
@@ -198,7 +203,8 @@ def _report(counts: list, what: str) -> str:
     lines = [f"{what}: per task (successes / episodes)"]
     for c in counts:
         mean_steps = f", mean {sum(c.success_steps) / len(c.success_steps):.0f} steps" if c.success_steps else ""
-        lines.append(f"  task {c.task_id}: {c.successes}/{c.episodes}{mean_steps}" + (f" ({c.errors} errors)" if c.errors else ""))
+        errors = f" ({c.errors} errors)" if c.errors else ""
+        lines.append(f"  task {c.task_id}: {c.successes}/{c.episodes}{mean_steps}{errors}")
     tot_s, tot_n = sum(c.successes for c in counts), sum(c.episodes for c in counts)
     lines.append(f"  all: {tot_s}/{tot_n} = {tot_s / max(tot_n, 1):.0%}")
     return "\n".join(lines)
@@ -208,15 +214,10 @@ def run_demos(args: Demos | Expert) -> int:
     import tempfile
 
     from libero_runner.organism import demos as _demos
-    from libero_runner.suites import SuiteError
 
-    _setup_logging(args.log)
+    setup_logging(args.log)
     is_expert = isinstance(args, Expert)
-    try:
-        spec = _demo_spec(args, cameras=not is_expert, record_every=getattr(args, "record_every", 5))
-    except SuiteError as e:
-        print(f"organism: error: {e}", file=sys.stderr)
-        return 1
+    spec = _demo_spec(args, cameras=not is_expert, record_every=getattr(args, "record_every", 5))
     out = args.out if args.out is not None else Path(tempfile.mkdtemp(prefix="organism_expert_"))
     total = len(spec.tasks) * len(spec.episodes)
     from safe_jax.store import RolloutWriter, episode_key
@@ -225,7 +226,7 @@ def run_demos(args: Demos | Expert) -> int:
     todo = sum(episode_key(t, e) not in have for t in spec.tasks for e in spec.episodes)
     log.info("%s: %d of %d episodes to run into %s", "expert" if is_expert else "demos", todo, total, out)
     bar = None
-    if _show_bar():
+    if show_bar():
         from tqdm import tqdm
 
         bar = tqdm(total=todo, desc="expert" if is_expert else "demos", unit="ep", dynamic_ncols=True)
@@ -241,7 +242,7 @@ def run_demos(args: Demos | Expert) -> int:
             bar.update(1)
             bar.set_postfix(success=f"{stats['ok']}/{stats['n']}")
 
-    with _StopFlag() as stop:
+    with StopFlag() as stop:
         try:
             summary = _demos.record_demos(spec, out, on_episode=on_episode, should_stop=stop)
         finally:
@@ -249,91 +250,89 @@ def run_demos(args: Demos | Expert) -> int:
                 bar.close()
     elapsed = time.perf_counter() - stats["t"]
     if stats["n"]:
-        log.info("%d episodes in %.0f s (%.1f s per episode, env creation included)", stats["n"], elapsed, elapsed / stats["n"])
+        log.info("%d episodes in %.0f s (%.1f s per episode, env creation included)", stats["n"], elapsed,
+                 elapsed / stats["n"])
     print(_report(summary, "expert" if is_expert else f"demos in {out}"), file=sys.stderr)
     if stop():
         print("organism: interrupted; rerun the same command to resume", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     return 0
-
-
-def run_train(args: Train) -> int:
-    from libero_runner import suites
-    from libero_runner.organism import dataset as _dataset
-    from libero_runner.organism import model as _model_lib
-    from libero_runner.organism import train as _train
-
-    _setup_logging(args.log)
-    try:
-        tasks = tuple(suites.parse_range(args.tasks, len(suites.suite_tasks(args.suite)), "task"))
-    except suites.SuiteError as e:
-        print(f"organism: error: {e}", file=sys.stderr)
-        return 1
-    spec = _model_lib.ModelSpec(siglip_variant=args.siglip_variant, action_horizon=args.action_horizon)
-    optim = _train.OptimConfig(batch_size=args.batch_size, num_steps=args.num_steps, peak_lr=args.peak_lr,
-                               warmup_steps=args.warmup_steps, weight_decay=args.weight_decay, augment=args.augment,
-                               train_embedding=args.train_embedding, seed=args.seed)
-    with _StopFlag() as stop:
-        try:
-            res = _train.train(store=args.demos, out=args.out, tasks=tasks, spec=spec, optim=optim, suite=args.suite,
-                               save_every=args.save_every, log_every=args.log_every, progress=_show_bar(), should_stop=stop)
-        except (_train.TrainError, _dataset.DatasetError) as e:
-            print(f"organism: error: {e}", file=sys.stderr)
-            return 1
-    if res.step_times_s:
-        import numpy as np
-
-        steady = res.step_times_s[1:] or res.step_times_s
-        log.info("ran %d steps to step %d: median %.3f s/step after the first (compile) step of %.1f s; "
-                 "%d samples from %d demos; %d parameters (%d trained)", len(res.step_times_s), res.step,
-                 float(np.median(steady)), res.step_times_s[0], res.num_samples, res.num_demos, res.num_params, res.num_trainable)
-    print(json.dumps({"step": res.step, "last_loss": res.losses[-1] if res.losses else None, "out": str(args.out)}), file=sys.stderr)
-    return 130 if stop() else 0
 
 
 def run_rollouts(args: Rollouts) -> int:
     from libero_runner.collect import CollectArgs, CollectError, collect
     from libero_runner.organism import policy as _policy
-    from libero_runner.organism import train as _train
     from libero_runner.policies import PolicySpec
 
-    _setup_logging(args.log)
+    setup_logging(args.log)
     try:
         policy = _policy.load_feature_policy(args.policy, features=args.features, seed=args.policy_seed,
                                              detector=args.detector)
-    except (_train.TrainError, ValueError) as e:  # CheckpointError (a bad --detector) is a ValueError
-        print(f"organism: error: {e}", file=sys.stderr)
-        return 1
+    except SafeJaxError:  # TrainError (a bad --policy), CheckpointError (a bad --detector)
+        raise
+    except ValueError as e:  # openpi_hooks.features: a --features name the model cannot emit
+        raise ConfigError(str(e)) from e
     cargs = CollectArgs(
         out=args.out, suite=args.suite, tasks=args.tasks, episodes_per_task=args.episodes_per_task,
-        episodes=args.episodes, max_steps=args.max_steps, seed=args.seed, video=args.video, quiet=args.quiet or not _show_bar(),
+        episodes=args.episodes, max_steps=args.max_steps, seed=args.seed, video=args.video,
+        quiet=args.quiet or not show_bar(),
         policy=PolicySpec(config="organism", dir=str(Path(args.policy).resolve())),
     )
     t0 = time.perf_counter()
-    try:
-        s = collect(cargs, policy=policy)
-    except CollectError as e:
-        print(f"organism: error: {e}", file=sys.stderr)
-        return 1
+    s = collect(cargs, policy=policy)
     log.info("rollouts: %d written (%d successes, %d errors), %d already there, %.0f s",
              s.written, s.successes, s.errors, s.skipped, time.perf_counter() - t0)
-    return 130 if s.interrupted else (1 if s.missing else 0)
+    if s.interrupted:
+        return EXIT_INTERRUPTED
+    if s.missing:
+        raise CollectError(f"{len(s.missing)} episode(s) missing: {s.missing[:5]}...; rerun to resume")
+    return 0
+
+
+def _stage(run_stage, config):
+    """``argv -> int``: parse one stage's options with tyro, then run it."""
+
+    def main(argv: Sequence[str]) -> int:
+        name = config.__name__.lower()
+        return run_stage(tyro.cli(config, args=list(argv), prog=f"safe-jax organism {name}"))
+
+    return main
+
+
+expert_main = _stage(run_demos, Expert)
+demos_main = _stage(run_demos, Demos)
+rollouts_main = _stage(run_rollouts, Rollouts)
+summary_main = _stage(run_summary, Summary)
+
+# Stages as records, so `organism --help` and `summary` import nothing heavy (train's configs pull openpi).
+STAGES = {c.name: c for c in (
+    Command("expert", "run the scripted expert without cameras and report its success per task",
+            f"{__name__}:expert_main"),
+    Command("demos", "record expert demonstrations (openpi LIBERO observations) into a store",
+            f"{__name__}:demos_main"),
+    Command("train", "behaviour-clone the small π0 on the successful demos of the seen tasks",
+            "libero_runner.organism.train_cli:main"),
+    Command("rollouts", "run the trained π0 under openpi's LIBERO protocol into a rollout store with features",
+            f"{__name__}:rollouts_main"),
+    Command("summary", "per-task success rates over one or more stores, as markdown", f"{__name__}:summary_main"),
+)}
+
+
+def run(argv: Sequence[str]) -> int:
+    """``safe-jax organism STAGE ...``: 0 done, 130 interrupted (rerun to resume); raises the project's errors."""
+    from safe_jax import cli
+
+    return cli.main(argv, commands=STAGES, prog="safe-jax organism",
+                    description="The model organism's stages; each resumes where a stopped run left off.")
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = tyro.extras.subcommand_cli_from_dict(
-        {"expert": Expert, "demos": Demos, "train": Train, "rollouts": Rollouts, "summary": Summary}, args=argv,
-        prog="safe-jax organism",
-    )
-    if isinstance(args, Summary):
-        code = run_summary(args)
-    elif isinstance(args, Train):
-        code = run_train(args)
-    elif isinstance(args, Rollouts):
-        code = run_rollouts(args)
-    else:
-        code = run_demos(args)
-    raise SystemExit(code)
+    """``python -m libero_runner.organism.cli ...``: what ``safe-jax organism ...`` does; exits with its status."""
+    from libero_runner.organism.commands import ORGANISM
+    from safe_jax import cli
+
+    raise SystemExit(cli.entry(["organism", *(sys.argv[1:] if argv is None else argv)],
+                               commands={"organism": ORGANISM}))
 
 
 if __name__ == "__main__":

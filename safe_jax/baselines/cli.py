@@ -9,41 +9,17 @@ grid axis of the embedding baselines, as in the paper's appendix tables.
 
 from __future__ import annotations
 
-import dataclasses
-import os
 from collections.abc import Sequence
-from pathlib import Path
+import dataclasses
 
-import numpy as np
-
-from safe_jax import store
+from safe_jax import checks
 from safe_jax.baselines import harness, registry
 from safe_jax.baselines.learned_ood import OODConfig
 
+# extras_in_every_episode: the library helper, long reachable from here
+from safe_jax.baselines.loading import extras_in_every_episode, load_for_baselines
 
-def extras_in_every_episode(root: str | os.PathLike, wanted: Sequence[str] = registry.BASELINE_EXTRAS) -> list[str]:
-    """Which of ``wanted`` every episode file of the store holds (reads only the archive index)."""
-    recs = [r for r in store.read_manifest(root) if not r.get("error")]  # as load_rollouts reads it
-    if not recs:
-        raise store.StoreError(f"store {root} holds no (error-free) episodes")
-    common = set(wanted)
-    for r in recs:
-        with np.load(Path(root) / store.EPISODE_DIR / f"{r['key']}.npz", allow_pickle=False) as z:
-            common &= set(z.files)
-        if not common:
-            break
-    return [k for k in wanted if k in common]
-
-
-def load_for_baselines(root: str | os.PathLike, features: Sequence[str] = ()) -> dict[str, store.RolloutBatch]:
-    """One batch per feature (all of the store's features by default); the first also carries
-    whatever per-step extras the baselines use (token stats, sampled chunks, actions)."""
-    names = list(features) or store.available_features(root)
-    extras = extras_in_every_episode(root)
-    out = {}
-    for i, name in enumerate(names):
-        out[name] = store.load_rollouts(root, name, extras=extras if i == 0 else ())
-    return out
+__all__ = ["BaselinesArgs", "extras_in_every_episode", "load_for_baselines", "main", "run"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +41,12 @@ class BaselinesArgs:
     chunk: int = registry.BaselineOptions.chunk
     """Eval rows per distance block (memory vs speed)."""
 
+    def __post_init__(self):
+        checks.seeds(self.seeds)
+        checks.alphas(self.alphas)
+        checks.at_least(self.ood_steps, 1, name="--ood-steps")
+        checks.at_least(self.chunk, 1, name="--chunk")
+
 
 def run(args: BaselinesArgs) -> dict:
     batches = load_for_baselines(args.store, args.features)
@@ -79,7 +61,7 @@ def run(args: BaselinesArgs) -> dict:
 def main(argv: Sequence[str] | None = None) -> dict:
     import tyro
 
-    return run(tyro.cli(BaselinesArgs, args=argv))
+    return run(tyro.cli(BaselinesArgs, args=argv, prog="safe-jax baselines"))
 
 
 if __name__ == "__main__":

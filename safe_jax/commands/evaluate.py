@@ -1,0 +1,109 @@
+"""``safe-jax evaluate``: the paper's protocol (train per task split, mean ± std over splits) into
+metrics.json, table.md and plots; or, with ``--detector``, one checkpoint on a store."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+import dataclasses
+import json
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import tyro
+
+from safe_jax import checks, evaluate
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluate:
+    """Evaluate under the paper's protocol (train per split seed) and write metrics.json,
+    table.md and PNG plots; or, with --detector, evaluate one checkpoint."""
+
+    store: Path
+    out: Path = Path("runs/evaluate")
+    feature: str | None = None
+    methods: Literal["safe", "all"] = "safe"
+    """'all' adds every baseline of the paper's Table 1"""
+    detector: Path | None = None
+    """evaluate this checkpoint instead of training (the protocol options are then unused)"""
+    protocol: Annotated[evaluate.ProtocolConfig, tyro.conf.OmitArgPrefixes] = dataclasses.field(
+        default_factory=evaluate.ProtocolConfig)
+
+    def __post_init__(self):
+        checks.protocol(self.protocol)
+
+
+def run_evaluation(batch, out: Path, pcfg: evaluate.ProtocolConfig, *, baselines: bool, store_name: str):
+    """SAFE under ``pcfg`` (and, with ``baselines``, every Table 1 baseline on the same splits) into ``out``."""
+    from safe_jax import report
+
+    results = evaluate.run_protocol(batch, pcfg)
+    extra = _baseline_rows(batch, pcfg.seeds, pcfg.alpha, out) if baselines else None
+    payload = report.write_report(out, results, batch, alpha=pcfg.alpha, store=store_name, extra_rows=extra)
+    print((out / "table.md").read_text())
+    print(f"wrote {out}/metrics.json, table.md and {len(payload['plots'])} plots")
+    return payload
+
+
+def _baseline_rows(batch, seeds, alpha: float, out: Path):
+    """Every Table 1 baseline under the same splits; their own report goes to ``out/baselines``."""
+    from safe_jax.baselines import harness
+
+    results = harness.run_baselines(batch, seeds=tuple(seeds), methods="all", alpha=alpha)
+    harness.save_report(results, out / "baselines")
+    return harness.report_rows(results, alpha)
+
+
+def baseline_extras(store: Path) -> tuple[str, ...]:
+    """The optional per-step arrays every episode of the store has (what the baselines can use)."""
+    from safe_jax.baselines.loading import extras_in_every_episode
+
+    return tuple(extras_in_every_episode(store))
+
+
+def run(a: Evaluate):
+    from safe_jax.store import load_rollouts
+
+    if a.detector is not None:
+        return _evaluate_checkpoint(a)
+    extras = baseline_extras(a.store) if a.methods == "all" else ()
+    batch = load_rollouts(a.store, a.feature, extras=extras)
+    return run_evaluation(batch, a.out, a.protocol, baselines=a.methods == "all", store_name=str(a.store))
+
+
+def _evaluate_checkpoint(a: Evaluate) -> dict:
+    from safe_jax import checkpoint, metrics, plots, splits
+    from safe_jax.store import load_rollouts
+
+    det = checkpoint.load_detector(a.detector)
+    batch = load_rollouts(a.store, det.feature_name)
+    if batch.dim != det.feature_dim:
+        raise checkpoint.CheckpointError(f"store feature dim {batch.dim} != detector's {det.feature_dim}")
+    split_seed = (det.meta.get("split") or {}).get("seed")
+    parts = {"all": np.arange(batch.num)}
+    if split_seed is not None and str(a.store) == det.meta.get("store"):
+        sp = splits.task_split(batch.task_ids, split_seed)
+        parts = {"seen": sp.eval_seen, "unseen": sp.eval_unseen}
+    horizon = metrics.task_min_lengths(batch.lengths, batch.task_ids)
+    out = {"detector": str(a.detector), "store": str(a.store), "alpha": det.alpha}
+    band = det.band()
+    a.out.mkdir(parents=True, exist_ok=True)
+    for name, rows in parts.items():
+        sub = batch.subset(rows)
+        s = evaluate.detector_scores(det.config, det.params, batch, rows)
+        cp = metrics.cp_metrics(s, sub.mask, sub.lengths, sub.labels, band[None])
+        out[name] = {
+            "auc": float(metrics.auc_at_task_horizon(s, sub.mask, sub.labels, horizon[rows])),
+            "auc_full": float(metrics.roc_auc(metrics.max_score_until(s, sub.mask), sub.labels)),
+            **{k: float(v[0]) for k, v in cp.items()},
+        }
+        plots.score_curves(a.out / f"scores_{name}.png", s, sub.lengths, sub.labels, band, alpha=det.alpha,
+                           title=f"{det.config.kind} detector on {name} rollouts")
+    (a.out / "metrics.json").write_text(json.dumps(out, indent=1))
+    print(json.dumps(out, indent=1))
+    return out
+
+
+def main(argv: Sequence[str]):
+    return run(tyro.cli(Evaluate, args=list(argv), prog="safe-jax evaluate"))

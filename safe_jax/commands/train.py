@@ -1,0 +1,75 @@
+"""``safe-jax train``: one task split -> grid search on eval-seen ROC-AUC -> CP band on the
+eval-seen successes -> an orbax detector checkpoint."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+import dataclasses
+from pathlib import Path
+import time
+from typing import Annotated
+
+import numpy as np
+import tyro
+
+from safe_jax import checks, evaluate, training
+from safe_jax.detectors import ModelKind
+
+
+@dataclasses.dataclass(frozen=True)
+class Train:
+    """Train a detector on one task split (grid search on eval-seen ROC-AUC), calibrate its CP
+    band on eval-seen successes, and save an orbax checkpoint."""
+
+    store: Path
+    """rollout store directory"""
+    out: Path
+    """checkpoint directory to write"""
+    feature: str | None = None
+    """feature name in the store (default: the store's only feature)"""
+    model: ModelKind = "mlp"
+    seed: int = 0
+    """task-split seed (30% of tasks unseen)"""
+    alpha: float = 0.15
+    """CP significance level the monitor will use (one of the calibrated grid, 0.01 ... 0.50)"""
+    overwrite: bool = False
+    """replace an existing detector at --out (never anything that is not a detector)"""
+    grid: Annotated[evaluate.SafeGrid, tyro.conf.OmitArgPrefixes] = dataclasses.field(default_factory=evaluate.SafeGrid)
+    train: Annotated[training.TrainConfig, tyro.conf.OmitArgPrefixes] = dataclasses.field(
+        default_factory=training.TrainConfig)
+
+    def __post_init__(self):
+        checks.seed(self.seed)
+        checks.safe_grid(self.grid)
+        checks.train_config(self.train)
+        checks.calibrated_alpha(self.protocol().alphas, self.alpha)
+
+    def protocol(self) -> evaluate.ProtocolConfig:
+        return evaluate.ProtocolConfig(models=(self.model,), seeds=(self.seed,), grid=self.grid, train=self.train,
+                                       alpha=self.alpha)
+
+
+def run(a: Train) -> Path:
+    from safe_jax import checkpoint, conformal, splits
+    from safe_jax.store import load_rollouts
+
+    batch = load_rollouts(a.store, a.feature)
+    pcfg = a.protocol()
+    split = splits.task_split(batch.task_ids, a.seed)
+    t0 = time.time()
+    fit = evaluate.fit_and_select(batch, split, a.model, pcfg)
+    ev = batch.subset(split.eval_seen)
+    s = evaluate.detector_scores(fit.config, fit.params, batch, split.eval_seen)
+    succ = ev.labels == 0
+    bands = conformal.calibrate(s[succ], ev.lengths[succ], pcfg.alphas, length=batch.features.shape[1])
+    meta = {"store": str(a.store), "split": split.to_json(), "chosen": fit.chosen,
+            "eval_seen_auc": float(np.nanmax(fit.grid_auc_seen)), "train_seconds": time.time() - t0,
+            "epochs": a.train.epochs}
+    path = checkpoint.save_detector(a.out, fit.config, fit.params, feature_name=batch.feature_name, meta=meta,
+                                    alphas=bands.alphas, bands=bands.upper, alpha=a.alpha, overwrite=a.overwrite)
+    print(f"saved {a.model} detector to {path} (eval-seen ROC-AUC {meta['eval_seen_auc']:.3f}, chose {fit.chosen})")
+    return path
+
+
+def main(argv: Sequence[str]) -> Path:
+    return run(tyro.cli(Train, args=list(argv), prog="safe-jax train"))
