@@ -7,7 +7,7 @@ directory.
 Writes cannot destroy anything. ``save_detector`` refuses a path that holds anything but a
 safe-jax detector, and replaces a detector only with ``overwrite=True``. The new checkpoint
 is written and verified beside the target, then swapped in by renames (old → ``.NAME.safe-jax-old``,
-new → NAME, then the old one is removed), so a kill at any instant leaves the old or the new
+new → NAME, then the old one is renamed to a trash name and removed), so a kill at any instant leaves the old or the new
 checkpoint loadable; the next load/save recovers a half-done swap. orbax's own ``force=True``
 deletes the target *before* writing: it is never used here.
 
@@ -45,10 +45,12 @@ _FORMAT_PREFIX = "safe-jax-detector/"
 # Names of the swap's siblings: ".NAME" + suffix, in the target's parent directory.
 _NEW_INFIX = ".safe-jax-new-"
 _OLD_SUFFIX = ".safe-jax-old"
+_TRASH_INFIX = ".safe-jax-trash-"  # a superseded copy being removed: renamed first, so a kill mid-removal
+# leaves a name that is unmistakably ours, never a half-deleted ".safe-jax-old" that looks foreign
 
 _DETECTOR_FIELDS = tuple(f.name for f in dataclasses.fields(det_lib.DetectorConfig))
 
-# Test seam: called with the name of each step of the swap ("written", "aside", "swapped", "removed"),
+# Test seam: called with the name of each step of the swap ("written", "aside", "swapped", "trashed", "removed"),
 # so a test can SIGKILL the process at exactly that instant.
 _swap_hook = None
 
@@ -230,22 +232,31 @@ def _step(name: str) -> None:
         _swap_hook(name)
 
 
+def _discard(copy: Path, target: Path) -> None:
+    trash = target.parent / f".{target.name}{_TRASH_INFIX}{uuid.uuid4().hex[:12]}"
+    os.rename(copy, trash)
+    _step("trashed")
+    shutil.rmtree(trash)
+
+
 def recover(path: str | os.PathLike) -> None:
-    """Finish what a killed save left: remove its unfinished new copies; if the target is gone but
-    the old copy was set aside, put it back; if both exist, the swap completed: drop the old copy.
-    Only our own, recognisable siblings are touched (a foreign '.NAME.safe-jax-old' is an error)."""
+    """Finish what a killed save left: remove its unfinished new copies and half-removed old ones;
+    if the target is gone but the old copy was set aside, put it back; if both exist, the swap
+    completed: drop the old copy. Only our own, recognisable siblings are touched (a foreign
+    '.NAME.safe-jax-old' is an error)."""
     path = Path(path).absolute()
     if not path.parent.is_dir():
         return
-    for p in path.parent.glob(f".{path.name}{_NEW_INFIX}*"):
-        shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+    for infix in (_NEW_INFIX, _TRASH_INFIX):
+        for p in path.parent.glob(f".{path.name}{infix}*"):
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
     aside = _aside(path)
     if not (aside.exists() or aside.is_symlink()):
         return
     if not is_detector(aside):
         raise CheckpointError(f"{aside} is in the way of saving {path} and is not a safe-jax detector; move it away")
     if path.exists() or path.is_symlink():
-        shutil.rmtree(aside)
+        _discard(aside, path)
     else:
         os.rename(aside, path)
     _fsync_dir(path.parent)
@@ -337,7 +348,7 @@ def save_detector(
     _fsync_dir(path.parent)
     _step("swapped")
     if aside.exists():
-        shutil.rmtree(aside)
+        _discard(aside, path)
         _step("removed")
     return path
 
