@@ -36,7 +36,8 @@ def test_grasp_closes_across_the_narrowest_width(yaw):
 def test_round_object_needs_no_wrist_turn():
     """Every direction of a cylinder is equally narrow: the expert keeps its current yaw."""
     ang = np.linspace(0, 2 * np.pi, 72, endpoint=False)
-    pts = np.concatenate([np.stack([0.03 * np.cos(ang), 0.03 * np.sin(ang), np.full_like(ang, z)], 1) for z in (0, 0.07)])
+    ring = lambda z: np.stack([0.03 * np.cos(ang), 0.03 * np.sin(ang), np.full_like(ang, z)], 1)
+    pts = np.concatenate([ring(0), ring(0.07)])
     assert plan_grasp(pts, current_yaw=0.0).yaw == pytest.approx(0.0, abs=0.06)
     assert plan_grasp(pts, current_yaw=0.5).yaw == pytest.approx(0.5, abs=0.06)
 
@@ -97,8 +98,8 @@ def test_expert_succeeds_on_a_real_libero_object_episode():
     """Task 1 (cream cheese: a flat box the wrist must turn for) from init state 0, noise off,
     physics only: the env reports success well within the 280-step budget."""
     pytest.importorskip("libero")
-    from libero_runner.organism.demos import DemoProtocol, record_demo
     from libero_runner.env import LiberoEnv
+    from libero_runner.organism.demos import DemoProtocol, record_demo
     from libero_runner.organism.expert import PickPlaceExpert
     from libero_runner.suites import suite_tasks
 

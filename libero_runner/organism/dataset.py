@@ -8,6 +8,7 @@ from collections.abc import Sequence
 import dataclasses
 from pathlib import Path
 
+from jaxtyping import Float, Int
 import numpy as np
 
 from libero_runner.organism import model as _model_lib
@@ -43,7 +44,9 @@ class TrainingSet:
         return out
 
 
-def action_chunks(step_actions: np.ndarray, starts: np.ndarray, horizon: int) -> np.ndarray:
+def action_chunks(
+    step_actions: Float[np.ndarray, "n a"], starts: Int[np.ndarray, " c"], horizon: int  # noqa: F722
+) -> Float[np.ndarray, "c h a"]:  # noqa: F722
     """[n, a] per-step actions -> [len(starts), horizon, a], indices clamped to the last step."""
     idx = np.minimum(np.asarray(starts)[:, None] + np.arange(horizon)[None], len(step_actions) - 1)
     return step_actions[idx]
