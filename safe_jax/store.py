@@ -531,8 +531,6 @@ def merge_stores(
     source file) is resumed by running it again. ``features`` keeps only those features (every other
     per-step array is kept), e.g. to ship a small store. Returns the episodes copied by this call."""
     keep = None if features is None else {FEATURE_PREFIX + f for f in features}
-    dest_w = RolloutWriter(dest)  # sweeps the temp files of a killed earlier merge
-    in_dest = dest_w.done_keys()
     seen: dict[str, Path] = {}
     plan = []
     for src in sources:
@@ -542,6 +540,8 @@ def merge_stores(
                 raise StoreError(f"duplicate episode {k}: in {seen[k]} and {src}")
             seen[k] = Path(src)
             plan.append((Path(src), rec))
+    dest_w = RolloutWriter(dest)  # after the sources' manifests passed; sweeps a killed merge's temp files
+    in_dest = dest_w.done_keys()
 
     def copy_of(src: Path, rec: dict) -> tuple[dict, dict]:
         meta, arrays = read_episode(episode_path(src, rec["key"]), num_steps=rec.get("num_steps"))
