@@ -6,6 +6,7 @@ Only the process that owns the :class:`~safe_jax.store.RolloutWriter` writes (wo
 finished episodes to it), and every episode is written atomically, so a kill at any moment
 leaves complete episodes only. ``--workers N`` runs N simulator processes, each with its own
 policy client, on contiguous slices of the work (few env rebuilds: an env is per task).
+``--backend ray`` runs the same :class:`EpisodeRunner` in Ray workers (libero_runner.ray_backend).
 """
 
 from __future__ import annotations

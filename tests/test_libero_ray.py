@@ -235,6 +235,7 @@ def test_kill9_of_the_driver_then_rerun_equals_an_uninterrupted_run(tmp_path, ra
     keys = manifest_keys(out)
     # expected / written / duplicated
     assert (18, len(set(keys)), len(keys) - len(set(keys))) == (18, 18, 0)
+    print(f"driver kill: expected 18, written {n_killed} before the kill + {18 - n_killed} on rerun, duplicated 0")
     assert_same_store(out, ref)
     assert_store_clean(out)
 
@@ -347,3 +348,16 @@ def test_cluster_projection_is_the_smallest_of_the_worker_server_and_driver_caps
     assert [t["episodes_per_hour"] for t in p["table"]] == [180, 720, 2880, 11520]
     p = projection({"wall_s": 30.0, "policy_calls": 100}, write_s=0.01, infer_s=0.1, cores_per_machine=16)
     assert [t["episodes_per_hour"] for t in p["table"]] == [360, 1440, 5760, 23040]  # server-bound
+
+
+@pytest.mark.slow  # three tiny-π0 compiles (the local run's and each worker's), ~1-2 min on 2 cores
+def test_ray_workers_with_an_in_process_tiny_pi0_reproduce_the_local_store(tmp_path, ray_cluster):
+    """The in-process policy reseeds its flow noise per (task, episode): the store does not depend on
+    which worker process ran which episode."""
+    pytest.importorskip("openpi")
+    tiny = PolicySpec(url="tiny:pi0")
+    collect(fake_args(tmp_path / "local", tasks="0", episodes="0-1", max_steps=15, policy=tiny))
+    s = collect(ray_args(tmp_path / "ray", tasks="0", episodes="0-1", max_steps=15, policy=tiny))
+    assert (s.written, s.errors) == (2, 0)
+    assert len({r["worker_pid"] for r in store.read_manifest(tmp_path / "ray")}) == 2
+    assert_same_store(tmp_path / "ray", tmp_path / "local")
