@@ -136,7 +136,7 @@ def collect_on_ray(
 
     queue = collections.deque(items)
     failures: dict[str, list[str]] = collections.defaultdict(list)
-    slots = [spawn(i) for i in range(min(args.workers, len(items)))]
+    slots = [spawn(i) for i in range(min(_fitting_workers(ray, args), len(items)))]
     inflight: dict[object, _Slot] = {}
     streak = 0
     try:
@@ -156,7 +156,7 @@ def collect_on_ray(
                     raise CollectError(str(cause)) from None
                 raise CollectError(f"ray worker {slot.index} crashed on {item.key}: {type(cause).__name__}: {cause}\n"
                                    f"{e}") from None
-            except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError,
+            except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError, ray.exceptions.OutOfMemoryError,
                     ray.exceptions.NodeDiedError, ray.exceptions.ObjectLostError) as e:
                 reason = _death_reason(e)
                 failures[item.key].append(reason)
@@ -172,6 +172,8 @@ def collect_on_ray(
                                       f"worker: lost {len(failures[item.key])} time(s) running this episode "
                                       f"(--max-attempts {args.max_attempts}); last: {reason}", "worker")
                 meta, arrays, frames = _episode_meta(args, item, result, None), result.arrays, []
+            except ray.exceptions.RayError as e:  # e.g. a runtime env that cannot be set up, no node that fits
+                raise CollectError(f"Ray could not run worker {slot.index}: {_death_reason(e)}") from None
             lost = failures.get(item.key, [])
             meta["attempts"] = len(lost) + (meta.get("error_source") != "worker")  # runs, the lost ones included
             if lost:
@@ -184,6 +186,20 @@ def collect_on_ray(
             ray.kill(slot.actor, no_restart=True)  # their episodes in flight are dropped; a rerun redoes them
         if started_here:
             ray.shutdown()
+
+
+def _fitting_workers(ray, args: CollectArgs) -> int:
+    """--workers, capped at what the cluster's CPUs hold: a worker Ray cannot place would keep its
+    first episode waiting forever (the others would finish everything else, then the run would hang)."""
+    cpus = ray.cluster_resources().get("CPU", 0.0)
+    fits = int(cpus // args.ray_worker_cpus) if args.ray_worker_cpus > 0 else args.workers
+    if fits < 1:
+        raise CollectError(f"the Ray cluster has {cpus:g} CPUs; a worker needs --ray-worker-cpus "
+                           f"{args.ray_worker_cpus:g}")
+    if args.workers > fits:
+        log.warning("--workers %d: the Ray cluster's %g CPUs fit %d workers of %g CPUs; running %d",
+                    args.workers, cpus, fits, args.ray_worker_cpus, fits)
+    return min(args.workers, fits)
 
 
 def _death_reason(e: Exception) -> str:

@@ -108,6 +108,14 @@ def test_an_unreachable_policy_server_stops_the_ray_collection_with_one_line(tmp
         collect(ray_args(tmp_path, policy=PolicySpec(servers="127.0.0.1:8000,nohost")))
 
 
+def test_more_workers_than_the_cluster_holds_are_capped_not_left_waiting(tmp_path, ray_cluster, caplog):
+    with caplog.at_level("WARNING", logger="libero_runner.ray_backend"):
+        s = collect(ray_args(tmp_path, episodes_per_task=2, workers=5))  # 2 CPUs: 2 workers
+    assert (s.written, s.errors) == (6, 0)
+    assert len({r["worker_pid"] for r in store.read_manifest(tmp_path)}) == 2
+    assert any("fit 2 workers" in r.getMessage() for r in caplog.records)
+
+
 # ----------------------------------------------------------------------------- worker killed
 
 
