@@ -70,5 +70,7 @@ DEMO = Command("demo", "train, calibrate and evaluate SAFE on the embedded defau
 BASELINES = Command("baselines", "every Table 1 baseline on a rollout store, as a report",
                     "safe_jax.baselines.cli:main")
 MERGE = Command("merge", "join disjoint rollout stores (e.g. shards) into one", "safe_jax.commands.merge:main")
+ONLINE = Command("online", "replay a store as deployment streams: static vs online CP calibration",
+                 "safe_jax.commands.online:main")
 
-CORE = (TRAIN, CALIBRATE, EVALUATE, DEMO, BASELINES, MERGE)
+CORE = (TRAIN, CALIBRATE, EVALUATE, DEMO, BASELINES, MERGE, ONLINE)

@@ -1,0 +1,144 @@
+"""``safe-jax online``: replay a store's unseen-task episodes as deployment streams and compare the
+static CP band with online calibration (safe_jax.online): per-episode and cumulative FPR on
+successes, TPR, T-det, the table and a running-FPR plot."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+import contextlib
+import csv
+import dataclasses
+import io
+import json
+import os
+from pathlib import Path
+import tempfile
+
+import tyro
+
+from safe_jax import checks
+from safe_jax.errors import ConfigError
+
+DEFAULT_METHOD = "aci"  # chosen on the synthetic streams, see docs/online.md
+
+
+@dataclasses.dataclass(frozen=True)
+class Online:
+    """Replay a store as deployment streams: static vs online conformal calibration."""
+
+    detector: tuple[Path, ...]
+    """detector checkpoint(s) from `safe-jax train`, one per task split; each streams its split's unseen tasks"""
+    store: Path
+    """the rollout store the detectors were trained on (its eval-seen successes give the starting band)"""
+    out: Path
+    """output directory (episodes.csv, summary.json, table.md, running_fpr.png)"""
+    alphas: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2)
+    """target false-alarm rates (each must be in the checkpoints' calibrated grid)"""
+    shuffles: int = 4
+    """seeded shuffled stream orders, besides the collection order"""
+    order_seed: int = 0
+    gamma_aci: float = 0.05
+    """ACI step size of α_k"""
+    gamma_quantile: float = 0.1
+    """quantile-tracking step size of w (units of the band's width h)"""
+    plot: Path | None = None
+    """where to write the running-FPR plot (default: OUT/running_fpr.png)"""
+    overwrite: bool = False
+    """write into a non-empty --out (its files of the same names are replaced)"""
+
+    def __post_init__(self):
+        if not self.detector:
+            raise ConfigError("--detector: give at least one checkpoint")
+        checks.alphas(self.alphas)
+        checks.at_least(self.shuffles, 0, name="--shuffles")
+        checks.seed(self.order_seed, name="--order-seed")
+        for name, g in (("--gamma-aci", self.gamma_aci), ("--gamma-quantile", self.gamma_quantile)):
+            if not isinstance(g, int | float) or not 0.0 <= float(g) < 10.0:
+                raise ConfigError(f"{name} must be a number in [0, 10), got {g}")
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def run(a: Online) -> dict:
+    import numpy as np
+
+    from safe_jax import checkpoint, evaluate, online_replay, splits
+    from safe_jax.store import StoreError, load_rollouts
+
+    if a.out.exists() and (not a.out.is_dir() or any(a.out.iterdir())) and not a.overwrite:
+        raise ConfigError(f"--out {a.out} exists and is not empty; pass --overwrite to write into it")
+    dets = [checkpoint.load_detector(d) for d in a.detector]
+    names = {d.feature_name for d in dets}
+    if len(names) != 1:
+        raise ConfigError(f"--detector: the checkpoints expect different features {sorted(names)}")
+    batch = load_rollouts(a.store, names.pop())
+    T = batch.features.shape[1]
+    per_split, rows_csv, splits_json = [], [], []
+    for path, det in zip(a.detector, dets, strict=True):
+        if batch.dim != det.feature_dim:
+            raise checkpoint.CheckpointError(f"{path}: store feature dim {batch.dim} != detector's {det.feature_dim}")
+        split_seed = (det.meta.get("split") or {}).get("seed")
+        if split_seed is None or det.bands is None:
+            raise checkpoint.CheckpointError(f"{path}: no task split or CP band recorded (use safe-jax train)")
+        idx = [checks.calibrated_alpha(det.alphas, x) for x in a.alphas]
+        split = splits.task_split(batch.task_ids, split_seed)
+        calib = split.eval_seen[batch.labels[split.eval_seen] == 0]
+        stream = split.eval_unseen
+        sub = batch.subset(stream)
+        if sub.labels.min() == sub.labels.max():
+            raise StoreError(f"{path}: the unseen-task stream of split {split_seed} has only "
+                             f"{'failures' if sub.labels.min() else 'successes'}; FPR and TPR both need both")
+        s_cal = evaluate.detector_scores(det.config, det.params, batch, calib)
+        s = evaluate.detector_scores(det.config, det.params, batch, stream)
+        orders = online_replay.stream_orders([m.get("finished_at") for m in sub.meta] if sub.meta else [None] * len(
+            stream), a.shuffles, a.order_seed)
+        methods = online_replay.method_configs(a.gamma_aci, a.gamma_quantile, len(np.unique(sub.task_ids)))
+        res = online_replay.replay_scores(s_cal, batch.lengths[calib], s, sub.mask, sub.lengths, sub.labels,
+                                          sub.task_ids, a.alphas, orders, methods, length=T,
+                                          reference_bands=det.bands[idx])
+        per_split.append(res)
+        splits_json.append({"detector": str(path), "split": split.to_json(), "n_calibration": int(calib.size),
+                            "n_stream": int(stream.size), "stream_failures": int(sub.labels.sum())})
+        for m, r in res.items():
+            for i, alpha in enumerate(a.alphas):
+                for o, order in enumerate(orders):
+                    for pos, row in enumerate(order):
+                        rows_csv.append([split_seed, alpha, m, o, pos, sub.keys[row] if sub.keys else int(row),
+                                         int(sub.task_ids[row]), int(sub.labels[row]), int(r.first[i, o, pos]),
+                                         float(r.w[i, o, pos]), float(r.running_fpr[i, o, pos])])
+    combined = online_replay.combine(per_split)
+    note = (f"{len(dets)} split(s) × {a.shuffles + 1} orders (collection order + {a.shuffles} shuffles); "
+            f"γ_aci={a.gamma_aci:g}, γ_quantile={a.gamma_quantile:g}; store {a.store}")
+    a.out.mkdir(parents=True, exist_ok=True)
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["split", "alpha", "method", "order", "position", "episode", "task", "label", "first_flag", "w",
+                "running_fpr"])
+    w.writerows(rows_csv)
+    _write_atomic(a.out / "episodes.csv", buf.getvalue())
+    summary = {**online_replay.to_json(combined, a.alphas), "splits": splits_json, "note": note,
+               "default_method": DEFAULT_METHOD}
+    _write_atomic(a.out / "summary.json", json.dumps(summary, indent=2, allow_nan=True))
+    _write_atomic(a.out / "table.md", online_replay.table(combined, a.alphas, note=note))
+    plot = a.plot or a.out / "running_fpr.png"
+    online_replay.plot_running_fpr(plot, per_split, a.alphas, list(combined), title=f"online calibration: {a.store}",
+                                   note=note)
+    print(online_replay.table(combined, a.alphas, note=note))
+    print(f"wrote {a.out}/{{episodes.csv,summary.json,table.md}} and {plot}")
+    return summary
+
+
+def main(argv: Sequence[str]) -> dict:
+    return run(tyro.cli(Online, args=list(argv), prog="safe-jax online"))
