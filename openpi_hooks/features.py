@@ -21,9 +21,9 @@ from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
-
 from openpi.models import pi0 as _pi0
 from openpi.models import pi0_fast as _pi0_fast
+
 from openpi_hooks import pi0_fast_features, pi0_features
 from safe_jax.features import FeatureSpec
 
@@ -65,7 +65,7 @@ class FeatureSet:
     width: int
 
     @classmethod
-    def create(cls, kind: Kind, names: tuple[str, ...] | None, width: int) -> "FeatureSet":
+    def create(cls, kind: Kind, names: tuple[str, ...] | None, width: int) -> FeatureSet:
         names = DEFAULT_FEATURES[kind] if names is None else tuple(names)
         specs = []
         for name in names:
@@ -83,7 +83,7 @@ class FeatureSet:
     def dims(self) -> dict[str, int]:
         return {s.name: s.dim(self.width) for s in self.specs}
 
-    def with_name(self, name: str) -> "FeatureSet":
+    def with_name(self, name: str) -> FeatureSet:
         spec = FeatureSpec.parse(name)
         if spec.name in self.names:
             return self
@@ -99,7 +99,9 @@ def check_spec(kind: Kind, spec: FeatureSpec) -> None:
     _, axes = sources[spec.source]
     got = [a for a, _ in spec.axes]
     if sorted(got) != sorted(axes):
-        raise ValueError(f"feature {spec.name!r}: source {spec.source!r} has axes {axes}; name an op for each exactly once")
+        raise ValueError(
+            f"feature {spec.name!r}: source {spec.source!r} has axes {axes}; name an op for each exactly once"
+        )
 
 
 def sample_with_features(kind: Kind, model, rng, observation, sample_kwargs: dict[str, Any], **fast_kwargs):
@@ -123,7 +125,29 @@ def aggregate(fs: FeatureSet, raw: dict[str, jax.Array]) -> dict[str, jax.Array]
 
 
 def sample_k(kind: Kind, model, rng, observation, k: int, sample_kwargs: dict[str, Any], temperature: float):
-    """K extra action samples [K, B, ...] from ``split(rng, K)`` (vmapped). π0-FAST samples at ``temperature``."""
+    """K extra action samples [K, B, ...]; sample ``j`` is the one a single call with ``split(rng, K)[j]``
+    would draw (π0: its flow noise; π0-FAST: its token stream at ``temperature``). Traceable.
+
+    π0 vmaps its sampler over the keys: the prefix does not depend on the key, so vmap leaves it
+    unbatched (computed once), and the flow loop's trip count is static, so only the expert runs
+    K-wide. π0-FAST decodes all K in one batched loop (:func:`pi0_fast_features.sample_tokens_k`):
+    vmapping its early-stopping loop would select every sample's KV cache at every step."""
+    if not isinstance(k, int) or k < 1:
+        raise ValueError(f"k must be a positive Python int (static), got {k!r}")
+    keys = jax.random.split(rng, k)
+    kw = {key: v for key, v in sample_kwargs.items() if key != "noise"}
+    unknown = set(kw) - set(_SAMPLE_KWARGS[kind])
+    if unknown:
+        raise ValueError(f"sample_kwargs {sorted(unknown)} are not understood by the {kind} sampler")
+    if kind == "pi0_fast":
+        kw["temperature"] = temperature
+        return pi0_fast_features.sample_tokens_k(model, keys, observation, **kw)
+    return jax.vmap(lambda r: pi0_features.sample_actions_with_features(model, r, observation, **kw)[0])(keys)
+
+
+def sample_k_vmapped(kind: Kind, model, rng, observation, k: int, sample_kwargs: dict[str, Any], temperature: float):
+    """The single-call sampler vmapped over ``split(rng, K)``: the reference :func:`sample_k` must
+    equal sample for sample, and the baseline the latency benchmark compares it with."""
     keys = jax.random.split(rng, k)
     kw = {key: v for key, v in sample_kwargs.items() if key != "noise"}
     if kind == "pi0_fast":

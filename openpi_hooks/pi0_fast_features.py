@@ -21,15 +21,28 @@ Feature axes: ``("token",)`` then width.
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
-
+from jaxtyping import Array, Bool, Float, Int, Key
 from openpi.models import model as _model
 from openpi.models import pi0_fast as _pi0_fast
+
 from openpi_hooks import guards
 
 SOURCES = {"encoded": "pi0fast/encoded", "pre_logits": "pi0fast/pre_logits"}
 AXES = ("token",)
+# Shapes (jaxtyping; b batch, k samples, n decoding steps, v vocabulary, w width, s KV-cache length). Named
+# here rather than inline: ruff reads a string inside an annotation as a forward reference (F722).
+Rng = Key[Array, ""]
+Rngs = Key[Array, " k"]
+Tokens = Float[Array, "b n"]
+KTokens = Float[Array, "k b n"]
+LastLogit = Float[Array, "b 1 v"]
+Hidden = Float[Array, "b w"]
+Lengths = Int[Array, " b"]
+DecodeMask = Bool[Array, "b 1 s"]
 
 
 def check_model(model) -> None:
@@ -41,7 +54,9 @@ def check_model(model) -> None:
     )
     guards.require_attrs(model, ["embed_inputs", "PaliGemma"], "Pi0FAST")
     guards.require_params(
-        type(model).sample_actions, ["rng", "observation", "max_decoding_steps", "temperature"], "Pi0FAST.sample_actions"
+        type(model).sample_actions,
+        ["rng", "observation", "max_decoding_steps", "temperature"],
+        "Pi0FAST.sample_actions",
     )
     guards.require_attrs(model.PaliGemma.llm.module, ["vocab_size", "width"], "Pi0FAST's Gemma module")
 
@@ -54,7 +69,9 @@ def vocab_size(model) -> int:
     return int(model.PaliGemma.llm.module.vocab_size)
 
 
-def fast_action_vocab(paligemma_vocab_size: int, fast_vocab_size: int = 2048, skip_tokens: int = 128) -> tuple[int, int]:
+def fast_action_vocab(
+    paligemma_vocab_size: int, fast_vocab_size: int = 2048, skip_tokens: int = 128
+) -> tuple[int, int]:
     """The id range openpi's FASTTokenizer maps action tokens to: ``V-1-skip-t`` for t in [0, fast_vocab)."""
     hi = paligemma_vocab_size - skip_tokens  # exclusive: V-1-skip is the largest id
     lo = hi - fast_vocab_size
@@ -76,29 +93,36 @@ def _token_stats(logits: jax.Array, token: jax.Array, entropy_vocab: tuple[int, 
     return lp, ent
 
 
-def sample_actions_with_features(
-    model: _pi0_fast.Pi0FAST,
-    rng: jax.Array,
-    observation: _model.Observation,
-    *,
-    max_decoding_steps: int = 256,
-    temperature: float = 0.0,
-    entropy_vocab: tuple[int, int] | None = None,
-) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Returns ``(tokens [B, max_decoding_steps] float, features)`` with features as in the module doc."""
+class _Prefill(NamedTuple):
+    """The prefix (images + prompt) pass every decode starts from: its KV cache, sized for the decode."""
+
+    last_logit: LastLogit  # logits of the last prefix position: they decode token 0
+    kv_cache: Any  # gemma_fast KVCache, stacked over layers: (idx [L, b], k [L, b, T, n, h], v [L, b, T, n, h])
+    encoded: Hidden  # last layer at the last prefix position, before final_norm
+    pre_logits: Hidden  # ... and after it
+    prefill_size: int
+    prefill_len: Lengths
+    prefix_start: Lengths
+
+
+def _check_args(model, max_decoding_steps, entropy_vocab=None) -> None:
     if not isinstance(max_decoding_steps, int) or max_decoding_steps < 1:
         raise ValueError(f"max_decoding_steps must be a positive Python int (static), got {max_decoding_steps!r}")
     check_model(model)
     if entropy_vocab is not None:
         lo, hi = entropy_vocab
         if not 0 <= lo < hi <= vocab_size(model):
-            raise ValueError(f"entropy_vocab {entropy_vocab} is not a range inside the vocabulary [0, {vocab_size(model)})")
-    self = model
-    eos = _pi0_fast.PALIGEMMA_EOS_TOKEN
+            raise ValueError(
+                f"entropy_vocab {entropy_vocab} is not a range inside the vocabulary [0, {vocab_size(model)})"
+            )
+
+
+def _prefill(model: _pi0_fast.Pi0FAST, observation: _model.Observation, max_decoding_steps: int) -> _Prefill:
+    """openpi's prefix pass, op for op (left-aligned, KV cache padded for ``max_decoding_steps``)."""
     observation = _model.preprocess_observation(
         None, observation, train=False, image_keys=list(observation.images.keys())
     )
-    prefix_token_embeddings, prefix_mask, prefix_ar_mask = self.embed_inputs(observation)
+    prefix_token_embeddings, prefix_mask, prefix_ar_mask = model.embed_inputs(observation)
     prefix_attn_mask = _pi0_fast.make_attn_mask(prefix_mask, prefix_ar_mask)
     prefix_token_embeddings, prefix_mask, prefix_attn_mask = _pi0_fast.left_to_right_align(
         prefix_token_embeddings, prefix_mask, prefix_attn_mask
@@ -109,15 +133,48 @@ def sample_actions_with_features(
 
     prefix_attn_mask = jnp.pad(prefix_attn_mask, ((0, 0), (0, 0), (0, max_decoding_steps)))
     prefix_positions = jnp.cumsum(prefix_mask, axis=-1) - 1
-    prefix_logits, kv_cache, prefix_out = self.PaliGemma.llm(
+    prefix_logits, kv_cache, prefix_out = model.PaliGemma.llm(
         embedded_prefix=prefix_token_embeddings, mask=prefix_attn_mask, positions=prefix_positions, decode=True
     )
+    return _Prefill(
+        last_logit=prefix_logits[:, -1:],
+        kv_cache=kv_cache,
+        encoded=prefix_out["encoded"][:, -1],
+        pre_logits=prefix_out["pre_logits"][:, -1],
+        prefill_size=prefill_size,
+        prefill_len=prefill_len,
+        prefix_start=prefix_start,
+    )
 
-    last_logit = prefix_logits[:, -1:]
+
+def _decode_mask(pre: _Prefill, step, max_decoding_steps: int) -> DecodeMask:
+    """openpi's attention mask of decode step ``step``: the valid prefix and the tokens decoded so far."""
+    span = jnp.arange(pre.prefill_size + max_decoding_steps)[None, None, :]
+    return jnp.logical_and(
+        span >= pre.prefix_start[:, None, None],
+        span < (jnp.broadcast_to(pre.prefill_size + step + 1, (pre.prefix_start.shape[0], 1, 1))),
+    )
+
+
+def sample_actions_with_features(
+    model: _pi0_fast.Pi0FAST,
+    rng: Rng,
+    observation: _model.Observation,
+    *,
+    max_decoding_steps: int = 256,
+    temperature: float = 0.0,
+    entropy_vocab: tuple[int, int] | None = None,
+) -> tuple[Tokens, dict[str, Array]]:
+    """Returns ``(tokens [B, max_decoding_steps] float, features)`` with features as in the module doc."""
+    _check_args(model, max_decoding_steps, entropy_vocab)
+    self = model
+    eos = _pi0_fast.PALIGEMMA_EOS_TOKEN
+    pre = _prefill(model, observation, max_decoding_steps)
+    last_logit = pre.last_logit
     batch = last_logit.shape[0]
     output_tokens = jnp.zeros((batch, max_decoding_steps))
     width = feature_width(self)
-    hid_dtype = prefix_out["encoded"].dtype
+    hid_dtype = pre.encoded.dtype
     feats0 = {
         "encoded": jnp.zeros((batch, max_decoding_steps, width), hid_dtype),
         "pre_logits": jnp.zeros((batch, max_decoding_steps, width), hid_dtype),
@@ -126,7 +183,7 @@ def sample_actions_with_features(
         "mask": jnp.zeros((batch, max_decoding_steps), bool),
     }
     # hidden states of the position whose logits produce the next token
-    last_hidden = (prefix_out["encoded"][:, -1], prefix_out["pre_logits"][:, -1])
+    last_hidden = (pre.encoded, pre.pre_logits)
     seen_eos0 = jnp.zeros((batch,), bool)
 
     def step(carry):
@@ -157,12 +214,8 @@ def sample_actions_with_features(
         seen_eos = seen_eos | has_eos
 
         token_embedding = self.PaliGemma.llm(token, embed_only=True)
-        positions = prefill_len[:, None] + step + 1
-        mask = jnp.logical_and(
-            jnp.arange(prefill_size + max_decoding_steps)[None, None, :] >= prefix_start[:, None, None],
-            jnp.arange(prefill_size + max_decoding_steps)[None, None, :]
-            < (jnp.broadcast_to(prefill_size + step + 1, (prefix_start.shape[0], 1, 1))),
-        )
+        positions = pre.prefill_len[:, None] + step + 1
+        mask = _decode_mask(pre, step, max_decoding_steps)
         last_logit, kv_cache, out = self.PaliGemma.llm(
             embedded_prefix=token_embedding, mask=mask, positions=positions, decode=True, kv_cache=cache
         )
@@ -173,9 +226,96 @@ def sample_actions_with_features(
         (_, _, _, _, all_eos, step), _ = carry
         return (~all_eos) & (step < max_decoding_steps)
 
-    init = ((rng, last_logit, output_tokens, kv_cache, False, 0), (*last_hidden, feats0, seen_eos0))
+    init = ((rng, last_logit, output_tokens, pre.kv_cache, False, 0), (*last_hidden, feats0, seen_eos0))
     (_, _, output_tokens, _, _, _), (_, _, feats, _) = jax.lax.while_loop(cond, step, init)
     return output_tokens, feats
+
+
+def _repeat_rows(x: Array, k: int, axis: int = 0) -> Array:
+    """[..., b, ...] -> [..., k*b, ...] along ``axis``; row ``j*b + i`` is row ``i`` (sample-major)."""
+    x = jnp.expand_dims(x, axis)
+    shape = list(x.shape)
+    shape[axis] = k
+    x = jnp.broadcast_to(x, shape)
+    return x.reshape(*shape[:axis], k * shape[axis + 1], *shape[axis + 2 :])
+
+
+def sample_tokens_k(
+    model: _pi0_fast.Pi0FAST,
+    rngs: Rngs,
+    observation: _model.Observation,
+    *,
+    max_decoding_steps: int = 256,
+    temperature: float = 0.0,
+) -> KTokens:
+    """K token samples in one batched decode: ``out[j]`` is what ``Pi0FAST.sample_actions(rngs[j],
+    observation, ...)`` returns, token for token.
+
+    The prefix does not depend on the sample, so it runs once at batch ``b``; its KV cache is then
+    repeated to ``k*b`` rows and one ``lax.while_loop`` decodes all of them. Vmapping the
+    single-call sampler over the keys instead turns the loop's early-stop test into a per-sample
+    predicate, and XLA then selects every sample's whole carry (KV caches included) at every step.
+
+    Matching a single call exactly needs two things kept per sample ``j`` (a group of ``b`` rows):
+    its own key stream, split once per step as openpi splits its one key, and its own stop — a
+    single call stops when all of its ``b`` rows have emitted EOS, and the tokens it never decodes
+    stay 0. A finished group keeps riding the loop (static shapes) but writes nothing; the loop ends
+    when every group has stopped or at ``max_decoding_steps``.
+    """
+    _check_args(model, max_decoding_steps)
+    typed = jax.dtypes.issubdtype(rngs.dtype, jax.dtypes.prng_key)
+    if rngs.ndim != (1 if typed else 2):
+        raise ValueError(f"rngs must be K keys (jax.random.split(rng, K)), got shape {rngs.shape} dtype {rngs.dtype}")
+    k = int(rngs.shape[0])
+    eos = _pi0_fast.PALIGEMMA_EOS_TOKEN
+    pre = _prefill(model, observation, max_decoding_steps)
+    batch = pre.last_logit.shape[0]
+    rows = k * batch
+    # the KV cache is stacked over layers (nn.scan): its batch axis is 1
+    kv_cache = jax.tree.map(lambda x: _repeat_rows(x, k, axis=1), pre.kv_cache)
+    pre = pre._replace(
+        last_logit=_repeat_rows(pre.last_logit, k),
+        prefill_len=_repeat_rows(pre.prefill_len, k),
+        prefix_start=_repeat_rows(pre.prefix_start, k),
+    )
+    output_tokens = jnp.zeros((rows, max_decoding_steps))
+
+    def draw(keys, last_logit):
+        """One token per row; sample j's b rows are drawn with its key, as one call draws its batch."""
+        grouped = last_logit.reshape(k, batch, *last_logit.shape[1:])
+        token = jax.lax.cond(
+            temperature > 0.0,
+            lambda _: jax.vmap(lambda key, lg: jax.random.categorical(key, lg / temperature, axis=-1))(keys, grouped),
+            lambda _: jnp.argmax(grouped, axis=-1),
+            operand=None,
+        )
+        return token.reshape(rows, 1)
+
+    def step(carry):
+        keys, last_logit, output_tokens, cache, done, step = carry
+        split = jax.vmap(jax.random.split)(keys)
+        keys, keys_step = split[:, 0], split[:, 1]
+        token = draw(keys_step, last_logit)
+        live = ~jnp.repeat(done, batch)  # row j*b+i belongs to sample j
+        output_tokens = output_tokens.at[:, step].set(jnp.where(live, token[:, 0], 0).astype(output_tokens.dtype))
+        has_eos = jnp.any(token == eos, axis=-1).reshape(k, batch)
+        done = done | jnp.all(has_eos, axis=-1)
+
+        token_embedding = model.PaliGemma.llm(token, embed_only=True)
+        positions = pre.prefill_len[:, None] + step + 1
+        mask = _decode_mask(pre, step, max_decoding_steps)
+        last_logit, cache, _ = model.PaliGemma.llm(
+            embedded_prefix=token_embedding, mask=mask, positions=positions, decode=True, kv_cache=cache
+        )
+        return keys, last_logit, output_tokens, cache, done, step + 1
+
+    def cond(carry):
+        *_, done, step = carry
+        return (~jnp.all(done)) & (step < max_decoding_steps)
+
+    init = (rngs, pre.last_logit, output_tokens, kv_cache, jnp.zeros((k,), bool), 0)
+    _, _, output_tokens, _, _, _ = jax.lax.while_loop(cond, step, init)
+    return output_tokens.reshape(k, batch, max_decoding_steps)
 
 
 def decode_logits(model: _pi0_fast.Pi0FAST, pre_logits: jax.Array) -> jax.Array:
