@@ -53,6 +53,7 @@ def run(a: Train) -> Path:
     from safe_jax import checkpoint, conformal, splits
     from safe_jax.store import load_rollouts
 
+    _check_out(a.out, a.overwrite)
     batch = load_rollouts(a.store, a.feature)
     pcfg = a.protocol()
     split = splits.task_split(batch.task_ids, a.seed)
@@ -69,6 +70,17 @@ def run(a: Train) -> Path:
                                     alphas=bands.alphas, bands=bands.upper, alpha=a.alpha, overwrite=a.overwrite)
     print(f"saved {a.model} detector to {path} (eval-seen ROC-AUC {meta['eval_seen_auc']:.3f}, chose {fit.chosen})")
     return path
+
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    """What ``save_detector`` would refuse after training, refused before it (it still checks, atomically)."""
+    from safe_jax import checkpoint
+
+    if out.exists() or out.is_symlink():
+        if not checkpoint.is_detector(out):
+            raise checkpoint.CheckpointError(f"--out {out} exists and is not a safe-jax detector; not replacing it")
+        if not overwrite:
+            raise checkpoint.CheckpointError(f"--out {out} already holds a detector; pass --overwrite to replace it")
 
 
 def main(argv: Sequence[str]) -> Path:
