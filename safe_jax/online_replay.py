@@ -166,7 +166,7 @@ def plot_running_fpr(path, per_split: Sequence[Mapping[str, StreamResult]], alph
         ax.set_title(f"α = {a:g}")
         ax.set_xlabel("successful episodes seen")
     axes[0][0].set_ylabel("running FPR on successes")
-    axes[0][-1].legend(fontsize=7)
+    axes[0][-1].legend(fontsize=7, loc="upper right")
     if title:
         fig.suptitle(title, fontsize=9)
     if note:
