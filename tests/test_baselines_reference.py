@@ -197,7 +197,8 @@ def test_logpzo_loss_is_flow_matching_target(rng):
     t = np.asarray(jax.random.uniform(k_t, (7,)))
     x1 = np.asarray(jax.random.normal(k_n, (7, d)))
     xt = (1 - t[:, None]) * xb + t[:, None] * x1
-    tf = np.asarray(ood._time_features(t))
+    ang = t[:, None] * np.pi * np.array([1.0, 2.0, 4.0, 8.0])  # the time embedding, written out (not ood's own)
+    tf = np.concatenate([t[:, None], np.sin(ang), np.cos(ang)], 1)
     want = ((_np_mlp(vel, np.concatenate([xt, tf], 1)) - (x1 - xb)) ** 2).mean()
     assert float(ood._loss("logpzo", g, p, None, xb, key)) == pytest.approx(want, rel=1e-4)
 
@@ -227,7 +228,7 @@ def test_feature_baselines_ignore_padded_steps(key):
     clean = m.score_grid(b.subset(train), [b.subset(ev)], opts)
     noisy = m.score_grid(dirty.subset(train), [dirty.subset(ev)], opts)
     assert len(clean) == len(noisy) > 0
-    for (c1, s1), (c2, s2) in zip(clean, noisy):
+    for (c1, s1), (c2, s2) in zip(clean, noisy, strict=True):
         assert c1 == c2
         valid = b.subset(ev).mask
         np.testing.assert_allclose(s1[0][valid], s2[0][valid], rtol=1e-5, atol=1e-5)

@@ -41,17 +41,43 @@ def test_mlp_score_is_a_cumulative_sum_of_probabilities():
     assert np.all(inc > 0) and np.all(inc < 1) and np.all(s[:, -1] < 6)
 
 
-def test_class_weights_and_l2_follow_the_paper():
+def test_class_weights_follow_the_paper():
     labels = jnp.array([1, 0, 0, 0, 1, 0])
     valid = jnp.array([1, 1, 1, 1, 1, 0], bool)  # last row pads the batch
     w = np.asarray(training.class_weights(labels, valid))
     # N=5, n_fail=2, n_succ=3: w_fail = 5/3, w_succ = 5/4
     np.testing.assert_allclose(w, [5 / 3, 5 / 4, 5 / 4, 5 / 4, 5 / 3, 0.0], rtol=1e-6)
-    cfg = D.DetectorConfig(kind="mlp", input_dim=3, hidden=4)
-    _, p = D.split_params(cfg, 0)
-    d = p.to_pure_dict()
-    ref = float((np.asarray(d["hidden_layer"]["kernel"]) ** 2).sum() + (np.asarray(d["out"]["kernel"]) ** 2).sum())
-    assert abs(float(training.l2_penalty(p)) - ref) < 1e-5
+
+
+def _filled(params, kernel, bias):
+    """``params`` with every weight-matrix entry = ``kernel`` and every bias entry = ``bias``."""
+    def fill(path, a):
+        is_bias = any("bias" in str(getattr(k, "key", getattr(k, "name", k))) for k in path)
+        return jnp.full_like(a, bias if is_bias else kernel)
+
+    return jax.tree_util.tree_map_with_path(fill, params)
+
+
+# MLP (input 3, hidden 4): kernels 3x4 + 4x1 = 16 entries, biases 4 + 1 = 5.
+# LSTM (input 3, hidden 2): kernels 3x8 + recurrent 2x8 + head 2x1 = 42 entries, biases 8 + 1 = 9.
+L2_SHAPES = [("mlp", 4, 16, 5), ("lstm", 2, 42, 9)]
+
+
+@pytest.mark.parametrize("kind, hidden, n_kernel, n_bias", L2_SHAPES)
+def test_l2_penalty_is_the_sum_of_squared_weights(kind, hidden, n_kernel, n_bias):
+    """Reference value: every weight entry 2 (biases 0) gives 4 per entry, the LSTM's recurrent
+    kernel included."""
+    _, p = D.split_params(D.DetectorConfig(kind=kind, input_dim=3, hidden=hidden), 0)
+    assert float(training.l2_penalty(_filled(p, 2.0, 0.0))) == 4.0 * n_kernel
+
+
+@pytest.mark.xfail(strict=True, reason="known defect, left for a decision: l2_penalty tests path[-1] for 'bias', "
+                   "but an nnx.State leaf's last path entry is 'value', so biases are penalised too (docstring and "
+                   "design say weight matrices only); fixing it changes every trained detector and the README table")
+@pytest.mark.parametrize("kind, hidden, n_kernel, n_bias", L2_SHAPES)
+def test_l2_penalty_leaves_biases_out(kind, hidden, n_kernel, n_bias):
+    _, p = D.split_params(D.DetectorConfig(kind=kind, input_dim=3, hidden=hidden), 0)
+    assert float(training.l2_penalty(_filled(p, 2.0, 3.0))) == 4.0 * n_kernel  # biases would add 9 * n_bias
 
 
 @pytest.mark.parametrize("kind", ["mlp", "lstm"])
@@ -70,7 +96,7 @@ def test_vmapped_grid_equals_separate_runs(kind):
                                   progress=False)
         a = jax.tree_util.tree_leaves(training.index_params(joint.params, i))
         b = jax.tree_util.tree_leaves(training.index_params(one.params, 0))
-        for u, v in zip(a, b):
+        for u, v in zip(a, b, strict=True):
             np.testing.assert_allclose(u, v, rtol=2e-4, atol=2e-5)
         np.testing.assert_allclose(joint.losses[i], one.losses[0], rtol=2e-4, atol=1e-5)
 
@@ -78,8 +104,8 @@ def test_vmapped_grid_equals_separate_runs(kind):
 def test_training_rejects_bad_shapes():
     cfg = D.DetectorConfig(kind="mlp", input_dim=4)
     with pytest.raises(ValueError, match=r"\[N, T, 4\]"):
-        training.train_grid(cfg, training.Grid((1e-3,), (0.0,), (0,)), np.zeros((3, 5, 6)), np.ones((3, 5)), np.zeros(3),
-                            progress=False)
+        training.train_grid(cfg, training.Grid((1e-3,), (0.0,), (0,)), np.zeros((3, 5, 6)), np.ones((3, 5)),
+                            np.zeros(3), progress=False)
     with pytest.raises(ValueError, match="kind"):
         D.DetectorConfig(kind="gru", input_dim=3)
 
@@ -125,3 +151,37 @@ def test_shuffled_label_control_stays_near_chance(planted):
         shuffled = np.random.default_rng(seed).permutation(planted.labels)
         aucs.append(_fit_auc(planted, "mlp", 300, labels_override=shuffled, init_seed=seed))
     assert abs(np.mean(aucs) - 0.5) < 0.1, f"shuffled-label control reached ROC-AUC {aucs}"
+
+
+def test_protocol_result_rows_agree_with_an_independent_recomputation(planted):
+    """run_protocol's typed rows: each seed's ROC-AUC recomputed from its stored scores with
+    sklearn, the summary = numpy mean ± std of the seeds, the operating α (here outside the α
+    grid) calibrated and reported, and the JSON view holding the same numbers."""
+    import json
+
+    from sklearn.metrics import roc_auc_score
+
+    alpha = 0.125
+    pcfg = evaluate.ProtocolConfig(models=("mlp",), seeds=(0, 1), grid=evaluate.SafeGrid(lrs=(1e-3,), l2s=(1e-2,)),
+                                   train=training.TrainConfig(epochs=40), hidden=32, alpha=alpha)
+    res = evaluate.run_protocol(planted, pcfg, progress=False)
+    row = res.methods["SAFE-MLP"]
+    assert row.applies and len(row.per_seed) == 2 and len(res.artefacts["SAFE-MLP"]) == 2
+    horizon = metrics.task_min_lengths(planted.lengths, planted.task_ids)
+    for seed, art in zip(row.per_seed, res.artefacts["SAFE-MLP"], strict=True):
+        rows = art.split.eval_unseen
+        sub = planted.subset(rows)
+        s = np.asarray(art.scores["unseen"])
+        peak = np.array([s[i, : horizon[r]][sub.mask[i, : horizon[r]]].max() for i, r in enumerate(rows)])
+        assert seed.auc_unseen == pytest.approx(roc_auc_score(sub.labels, peak), abs=1e-6)
+        assert seed.config == {"lr": 1e-3, "l2": 1e-2, "seed": seed.seed * 1000}
+        assert art.bands.alphas[art.bands.index(alpha)] == pytest.approx(alpha)
+    aucs = [p.auc_unseen for p in row.per_seed]
+    assert row.summary.auc_unseen.mean == pytest.approx(np.mean(aucs))
+    assert row.summary.auc_unseen.std == pytest.approx(np.std(aucs))
+    tnrs = [p.cp_unseen.rate("tnr", alpha) for p in row.per_seed]
+    assert row.summary.alpha == alpha and row.summary.cp_unseen.tnr.mean == pytest.approx(np.mean(tnrs))
+    loaded = json.loads(json.dumps(res.to_json()))
+    assert loaded["methods"]["SAFE-MLP"]["summary"]["cp_unseen"]["tnr"]["mean"] == pytest.approx(np.mean(tnrs))
+    assert [p["auc_unseen"] for p in loaded["methods"]["SAFE-MLP"]["per_seed"]] == aucs
+    assert loaded["protocol"]["alpha"] == alpha

@@ -11,7 +11,6 @@ X = np.random.default_rng(0).normal(size=(3, 5, 4)).astype(np.float32)  # [flow,
 
 @pytest.mark.parametrize("axis", [0, 1])
 def test_ops_match_numpy(axis):
-    f = jax.jit(lambda x, op=None: x, static_argnames="op")
     ref = {
         "first": np.take(X, 0, axis=axis),
         "last": np.take(X, -1, axis=axis),
@@ -19,9 +18,8 @@ def test_ops_match_numpy(axis):
         "first_last": np.concatenate([np.take(X, 0, axis=axis), np.take(X, -1, axis=axis)], -1),
     }
     for op, r in ref.items():
-        out = jax.jit(lambda x: aggregate(x, op, axis))(X)
+        out = jax.jit(lambda x, op=op: aggregate(x, op, axis))(X)
         np.testing.assert_allclose(out, r, rtol=1e-6, atol=1e-6)
-    del f
     n = X.shape[axis]
     out = aggregate(X, "concat3", axis)
     pos = np.round(np.linspace(0, n - 1, 3)).astype(int)
