@@ -35,7 +35,7 @@ sysdeps:
 
 $(VENV)/.all: pyproject.toml | $(BIN)/python sysdeps
 	$(PIP) install -q $(TORCH)
-	$(PIP) install -q -e '.[openpi,libero,ray,dev]'
+	$(PIP) install -q -e '.[openpi,libero,ray,rerun,dev]'
 	$(PIP) install -q --no-deps $(OPENPI_DIST)
 	touch $(VENV)/.core $@
 
