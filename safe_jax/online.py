@@ -170,9 +170,15 @@ def multiplier(cfg: OnlineConfig, parts: BandParts, state: OnlineState, task: Ar
     return jnp.where(q > 1.0, jnp.inf, jnp.where(q < 0.0, -jnp.inf, inside))
 
 
+# "never flag" / "always flag" as finite thresholds: a monitor reports a non-finite threshold as an
+# error (safe_jax.monitor), and for any finite score s, s >= +MAX is false and s >= -MAX is true.
+NEVER = float(np.finfo(np.float32).max)
+
+
 def band_for(parts: BandParts, w: Scalar) -> Curve:
-    """``μ + w·h`` (w = ±∞ gives ±∞ everywhere: never / always flag)."""
-    return jnp.where(jnp.isinf(w), w, parts.mean + jnp.where(jnp.isinf(w), 0.0, w) * parts.width)
+    """``μ + w·h``; w = ±∞ (ACI's α_k outside (0, 1)) gives ±:data:`NEVER` everywhere: never / always flag."""
+    finite = parts.mean + jnp.where(jnp.isinf(w), 0.0, w) * parts.width
+    return jnp.where(jnp.isinf(w), jnp.sign(w) * NEVER, jnp.clip(finite, -NEVER, NEVER))
 
 
 def episode_band(cfg: OnlineConfig, parts: BandParts, state: OnlineState, task: ArrayLike) -> Curve:

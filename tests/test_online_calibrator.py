@@ -135,5 +135,36 @@ def test_aci_level_out_of_range_never_or_always_flags(calib):
     state = online.init_state(cfg, parts)
     never = online.OnlineState(**{**state.__dict__, "level": state.level - 0.2})  # α_k < 0
     always = online.OnlineState(**{**state.__dict__, "level": state.level + 0.95})  # α_k > 1
-    assert np.all(np.isposinf(np.asarray(online.episode_band(cfg, parts, never, 0))))
-    assert np.all(np.isneginf(np.asarray(online.episode_band(cfg, parts, always, 0))))
+    # finite (a monitor reports a non-finite threshold as an error), beyond any finite score
+    assert np.all(np.asarray(online.episode_band(cfg, parts, never, 0)) == online.NEVER)
+    assert np.all(np.asarray(online.episode_band(cfg, parts, always, 0)) == -online.NEVER)
+    scores = np.full((1, T), 1e30, np.float32)
+    mask = np.ones((1, T), bool)
+    assert int(conformal.first_flag(scores, mask, online.episode_band(cfg, parts, never, 0))[0]) == -1
+    assert int(conformal.first_flag(-scores, mask, online.episode_band(cfg, parts, always, 0))[0]) == 0
+
+
+def test_online_band_drops_into_a_monitor():
+    # what a server does between episodes: swap params["band"]; same shape, so the same compiled step
+    import jax
+
+    from safe_jax import monitor
+
+    m = monitor.Monitor.random("f", 8, band_len=T, alpha=0.1)
+    cfg = online.OnlineConfig(rule="quantile", gamma=0.5)
+    parts = online.parts_from_band(m.params["band"], 0.1)
+    state = online.init_state(cfg, parts)
+    for _ in range(3):  # three flagged successes: the band widens
+        state = online.observe(cfg, parts, state, 0, True, True)
+    band = online.episode_band(cfg, parts, state, 0)
+    assert band.shape == m.params["band"].shape and np.all(np.asarray(band) > np.asarray(m.params["band"]))
+    feats = np.random.default_rng(0).normal(size=(T, 8)).astype(np.float32)
+    step = jax.jit(m.step)
+    st, flags = m.init_state(), []
+    for x in feats:
+        st, out = step({**m.params, "band": band}, st, x)
+        assert bool(out["valid"])
+        flags.append(bool(out["flag"]))
+    scores = np.asarray(monitor.run_stream(m, feats)["score"])[None]
+    first = int(conformal.first_flag(scores, np.ones(scores.shape, bool), band)[0])
+    assert first == (flags.index(True) if any(flags) else -1)
