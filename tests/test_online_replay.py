@@ -31,7 +31,7 @@ def trained(tmp_path_factory):
     return root, store, det
 
 def _run(det, store, out, **kw):
-    return online_cmd.run(online_cmd.Online(detector=(det,), store=store, out=out, alphas=ALPHAS, shuffles=2, **kw))
+    return online_cmd.run(online_cmd.Online(detector=(det,), store=(store,), out=out, alphas=ALPHAS, shuffles=2, **kw))
 
 
 def test_static_replay_is_the_evaluation_of_the_unseen_tasks(trained, tmp_path):
@@ -77,9 +77,11 @@ def test_refusals(trained, tmp_path):
         _run(det_path, store, out)
     assert (out / "mine.txt").read_text() == "user data"
     with pytest.raises(ConfigError, match="calibrated"):
-        online_cmd.run(online_cmd.Online(detector=(det_path,), store=store, out=tmp_path / "o", alphas=(0.123,)))
+        online_cmd.run(online_cmd.Online(detector=(det_path,), store=(store,), out=tmp_path / "o", alphas=(0.123,)))
+    with pytest.raises(ConfigError, match="one per detector"):
+        online_cmd.Online(detector=(det_path,), store=(store, store), out=tmp_path / "o")
     with pytest.raises(ConfigError, match="--shuffles"):
-        online_cmd.Online(detector=(det_path,), store=store, out=tmp_path / "o", shuffles=-1)
+        online_cmd.Online(detector=(det_path,), store=(store,), out=tmp_path / "o", shuffles=-1)
     # a band recalibrated on other data is not the eval-seen band the replay starts from
     other = root / "recalibrated"
     shutil.copytree(det_path, other)

@@ -28,8 +28,9 @@ class Online:
 
     detector: tuple[Path, ...]
     """detector checkpoint(s) from `safe-jax train`, one per task split; each streams its split's unseen tasks"""
-    store: Path
-    """the rollout store the detectors were trained on (its eval-seen successes give the starting band)"""
+    store: tuple[Path, ...]
+    """the rollout store the detectors were trained on (its eval-seen successes give the starting band):
+    one for all detectors, or one per detector"""
     out: Path
     """output directory (episodes.csv, summary.json, table.md, running_fpr.png)"""
     alphas: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2)
@@ -49,6 +50,9 @@ class Online:
     def __post_init__(self):
         if not self.detector:
             raise ConfigError("--detector: give at least one checkpoint")
+        if len(self.store) not in (1, len(self.detector)):
+            raise ConfigError(f"--store: give one store or one per detector ({len(self.detector)}), "
+                              f"got {len(self.store)}")
         checks.alphas(self.alphas)
         checks.at_least(self.shuffles, 0, name="--shuffles")
         checks.seed(self.order_seed, name="--order-seed")
@@ -83,10 +87,13 @@ def run(a: Online) -> dict:
     names = {d.feature_name for d in dets}
     if len(names) != 1:
         raise ConfigError(f"--detector: the checkpoints expect different features {sorted(names)}")
-    batch = load_rollouts(a.store, names.pop())
-    T = batch.features.shape[1]
+    feature = names.pop()
+    stores = a.store * len(dets) if len(a.store) == 1 else a.store
+    batches = {p: load_rollouts(p, feature) for p in dict.fromkeys(stores)}
     per_split, rows_csv, splits_json = [], [], []
-    for path, det in zip(a.detector, dets, strict=True):
+    for path, det, store_path in zip(a.detector, dets, stores, strict=True):
+        batch = batches[store_path]
+        T = batch.features.shape[1]
         if batch.dim != det.feature_dim:
             raise checkpoint.CheckpointError(f"{path}: store feature dim {batch.dim} != detector's {det.feature_dim}")
         split_seed = (det.meta.get("split") or {}).get("seed")
@@ -109,8 +116,9 @@ def run(a: Online) -> dict:
                                           sub.task_ids, a.alphas, orders, methods, length=T,
                                           reference_bands=det.bands[idx])
         per_split.append(res)
-        splits_json.append({"detector": str(path), "split": split.to_json(), "n_calibration": int(calib.size),
-                            "n_stream": int(stream.size), "stream_failures": int(sub.labels.sum())})
+        splits_json.append({"detector": str(path), "store": str(store_path), "split": split.to_json(),
+                            "n_calibration": int(calib.size), "n_stream": int(stream.size),
+                            "stream_failures": int(sub.labels.sum())})
         for m, r in res.items():
             for i, alpha in enumerate(a.alphas):
                 for o, order in enumerate(orders):
@@ -119,8 +127,9 @@ def run(a: Online) -> dict:
                                          int(sub.task_ids[row]), int(sub.labels[row]), int(r.first[i, o, pos]),
                                          float(r.w[i, o, pos]), float(r.running_fpr[i, o, pos])])
     combined = online_replay.combine(per_split)
+    store_names = ", ".join(map(str, batches))
     note = (f"{len(dets)} split(s) × {a.shuffles + 1} orders (collection order + {a.shuffles} shuffles); "
-            f"γ_aci={a.gamma_aci:g}, γ_quantile={a.gamma_quantile:g}; store {a.store}")
+            f"γ_aci={a.gamma_aci:g}, γ_quantile={a.gamma_quantile:g}; store {store_names}")
     a.out.mkdir(parents=True, exist_ok=True)
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -133,8 +142,8 @@ def run(a: Online) -> dict:
     _write_atomic(a.out / "summary.json", json.dumps(summary, indent=2, allow_nan=True))
     _write_atomic(a.out / "table.md", online_replay.table(combined, a.alphas, note=note))
     plot = a.plot or a.out / "running_fpr.png"
-    online_replay.plot_running_fpr(plot, per_split, a.alphas, list(combined), title=f"online calibration: {a.store}",
-                                   note=note)
+    online_replay.plot_running_fpr(plot, per_split, a.alphas, list(combined),
+                                   title=f"online calibration, streams of {store_names}", note=note)
     print(online_replay.table(combined, a.alphas, note=note))
     print(f"wrote {a.out}/{{episodes.csv,summary.json,table.md}} and {plot}")
     return summary
