@@ -9,11 +9,19 @@ op per axis, e.g. ``hori=mean,diff=last``; the full feature name in a store is
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 import dataclasses
 import re
-from collections.abc import Mapping
 
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float
+
+# Shapes (jaxtyping; "*x" the axes of a stacked source, d the feature width). Named rather than
+# inline: ruff reads a string inside an annotation as a forward reference (F722).
+Stacked = Float[ArrayLike, "*x d"]
+Reduced = Float[Array, "*y e"]  # one axis fewer; e = d times the op's multiplier
+PositionMask = Bool[ArrayLike, "*m"]
+Aggregated = Float[Array, "*b e"]  # every named axis reduced; leading batch axes kept
 
 OPS = ("first", "last", "mean", "first_last")  # plus "concatK", K evenly spaced vectors
 _CONCAT_RE = re.compile(r"^concat(\d+)$")
@@ -34,7 +42,7 @@ def output_multiplier(op: str) -> int:
     return int(m.group(1)) if m else 1
 
 
-def aggregate(x: jnp.ndarray, op: str, axis: int, mask: jnp.ndarray | None = None) -> jnp.ndarray:
+def aggregate(x: Stacked, op: str, axis: int, mask: PositionMask | None = None) -> Reduced:
     """Reduce ``axis`` of ``x`` with ``op``; the last axis (features) is where vectors concatenate.
 
     ``mask`` ([x.shape[axis]] or broadcastable to x without the feature axis) marks valid
@@ -97,7 +105,7 @@ class FeatureSpec:
         return f"{self.source}:" + ",".join(f"{a}={op}" for a, op in self.axes)
 
     @classmethod
-    def parse(cls, name: str) -> "FeatureSpec":
+    def parse(cls, name: str) -> FeatureSpec:
         """Inverse of :attr:`name`: ``'pi0/pre_velocity:hori=mean,diff=last'``."""
         if ":" not in name:
             raise ValueError(f"feature name {name!r} must look like 'source:axis=op,...'")
@@ -110,7 +118,9 @@ class FeatureSpec:
             axes.append((a.strip(), _valid_op(op.strip())))
         return cls(source=source, axes=tuple(axes))
 
-    def apply(self, x: jnp.ndarray, axis_names: tuple[str, ...], masks: Mapping[str, jnp.ndarray] | None = None):
+    def apply(
+        self, x: Stacked, axis_names: tuple[str, ...], masks: Mapping[str, PositionMask] | None = None
+    ) -> Aggregated:
         """Aggregate ``x`` whose leading named axes are ``axis_names`` (the last axis is features;
         extra leading batch axes before them are kept)."""
         names = list(axis_names)

@@ -6,7 +6,13 @@ from __future__ import annotations
 
 import dataclasses
 
+from jaxtyping import Int
 import numpy as np
+
+# Row indices into the rollout batch (jaxtyping; named rather than inline: ruff reads a string
+# inside an annotation as a forward reference, F722).
+Rows = Int[np.ndarray, " rows"]
+TaskIds = Int[np.ndarray, " n"]  # one per rollout of the batch
 
 UNSEEN_FRACTION = 0.3
 TRAIN_FRACTION = 0.6
@@ -17,9 +23,9 @@ class Split:
     seed: int
     seen_tasks: tuple[int, ...]
     unseen_tasks: tuple[int, ...]
-    train: np.ndarray  # row indices into the rollout batch
-    eval_seen: np.ndarray
-    eval_unseen: np.ndarray
+    train: Rows
+    eval_seen: Rows
+    eval_unseen: Rows
 
     def to_json(self) -> dict:
         return {
@@ -33,7 +39,7 @@ class Split:
 
 
 def task_split(
-    task_ids: np.ndarray,
+    task_ids: TaskIds,
     seed: int,
     unseen_fraction: float = UNSEEN_FRACTION,
     train_fraction: float = TRAIN_FRACTION,
