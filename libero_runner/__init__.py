@@ -10,4 +10,5 @@ Modules (importing this package imports none of them, nor the simulator):
 - ``collect``     resumable, sharded, multi-process collection into the store
 - ``cli``         ``collect`` / ``merge`` (tyro)
 - ``fake_sim``    a deterministic stand-in simulator for testing the collector without MuJoCo
+- ``organism``    the model organism: scripted expert, demos, BC training of a small π0, its policy
 """

@@ -9,5 +9,9 @@ Modules (import what you need; each pulls in openpi):
 - ``openpi_hooks.policy.MonitoredPolicy(policy, *, monitor=None, features=None, on_monitor_error="flag",
   num_samples=0, ...)`` with ``.infer(obs, *, session=None)``
 - ``openpi_hooks.server.MonitoredPolicyServer`` / ``serve_in_thread``; ``openpi_hooks.serve.main(argv)`` (CLI)
-- ``openpi_hooks.tiny``: random-weight tiny models of the real classes, tokenizers, LIBERO policies
+- ``openpi_hooks.tiny``: random-weight tiny models of the real classes, tokenizers, LIBERO policies (tests,
+  ``policy:tiny``)
+- ``openpi_hooks.siglip_variant.SiglipVariantPi0`` (π0 with a small SigLIP) and
+  ``openpi_hooks.local_tokenizer.LocalPaligemmaTokenizer`` (no download): shared by ``tiny`` and the organism
+- the ``safe/*`` keys of requests, replies and metadata: :mod:`safe_jax.wire`
 """

@@ -26,6 +26,7 @@ from typing import Any, Literal
 import flax.nnx as nnx
 import jax
 import jax.numpy as jnp
+from jaxtyping import Float
 import numpy as np
 from openpi.models import model as _model
 from openpi.policies import policy as _policy
@@ -188,7 +189,12 @@ class MonitoredPolicy(_policy.BasePolicy):
 
     # ------------------------------------------------------------------ inference
 
-    def infer(self, obs: dict, *, session: Session | None = None, noise: np.ndarray | None = None) -> dict:  # type: ignore[override]
+    def infer(  # type: ignore[override]
+        self, obs: dict, *, session: Session | None = None,
+        noise: Float[np.ndarray, "*b h a"] | None = None,  # noqa: F722
+    ) -> dict:
+        """openpi's outputs for ``obs`` plus the ``safe/*`` reply keys; ``noise`` (π0 only): the flow's
+        starting noise [H, a] (or [1, H, a]) instead of a draw from the policy's RNG."""
         session = self._default_session if session is None else session
         if not isinstance(obs, dict):
             raise ObservationError(f"observation must be a dict, got {type(obs).__name__}")
