@@ -21,8 +21,8 @@ from safe_jax.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 CORE_NAMES = [c.name for c in commands.CORE]
-ABOVE_CORE = ("serve", "collect", "organism")
-HEAVY = ("openpi", "openpi_client", "libero", "robosuite", "mujoco", "torch", "websockets")
+ABOVE_CORE = ("serve", "collect", "organism", "view")  # view: the core's, but needs the rerun extra
+HEAVY = ("openpi", "openpi_client", "libero", "robosuite", "mujoco", "torch", "websockets", "rerun")
 
 BLOCKER = textwrap.dedent(f"""
     import importlib.abc, sys
