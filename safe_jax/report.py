@@ -109,7 +109,7 @@ def write_report(
         lstm_ep = proto.get("lstm_epochs") or ep
         table += (f"\nSAFE training: {ep} epochs (LSTM {lstm_ep}; the paper uses 1000), grid lr "
                   f"{list(proto['grid']['lrs'])} × λ {list(proto['grid']['l2s'])}, selected on eval-seen ROC-AUC.\n")
-    _write_atomic(out / "table.md", table)
+    write_text_atomic(out / "table.md", table)
     pngs = []
     horizon = metrics.task_min_lengths(batch.lengths, batch.task_ids)
     for name, seeds in results.artefacts.items():
@@ -146,11 +146,11 @@ def write_report(
         "methods": {name: row.to_json() for name, row in rows.items()},
         "plots": [p.name for p in pngs],
     }
-    _write_atomic(out / "metrics.json", json.dumps(payload, indent=1, default=_default))
+    write_text_atomic(out / "metrics.json", json.dumps(payload, indent=1, default=_default))
     return payload
 
 
-def _write_atomic(path: Path, text: str) -> None:
+def write_text_atomic(path: Path, text: str) -> None:
     """Readers see the old file or the new one, never half of one."""
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)

@@ -317,10 +317,11 @@ def _jsonable(o):
 
 def save_report(results: BaselineRun, out_dir: str | Path) -> dict[str, Path]:
     """``results.json`` (NaN as null), ``table.md`` and ``cp_curves.png`` under ``out_dir``."""
+    from safe_jax.report import write_text_atomic  # report imports matplotlib: only when writing one
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"json": out / "results.json", "table": out / "table.md", "plot": out / "cp_curves.png"}
-    paths["json"].write_text(json.dumps(_jsonable(results.to_json()), indent=1, allow_nan=False))
-    paths["table"].write_text(format_table(results))
+    write_text_atomic(paths["json"], json.dumps(_jsonable(results.to_json()), indent=1, allow_nan=False))
+    write_text_atomic(paths["table"], format_table(results))
     plot_cp_curves(results, paths["plot"])
     return paths
