@@ -114,9 +114,9 @@ if [ "$SMOKE" = 1 ]; then
   TRAIN=(--rollouts 16 --steps 8 --dim 32 --epochs 2 --grid 4 --peak-n 256)
   NAME=latency_smoke
 else
-  # π0: 10 flow steps; π0-FAST: 256 decoding steps (the paper's settings); K=10 for figure 2
+  # π0: 10 flow steps; π0-FAST: 256 decoding steps (the paper's settings); K = 2, 5, 10 for figure 2
   # (one detector: every extra one costs two full-model compiles; the MLP is the paper's 0.73 ms figure)
-  LAT=(--size full --warmup 2 --reps 10 --detectors mlp --num-samples 10 --no-fused-k)
+  LAT=(--size full --warmup 2 --reps 10 --detectors mlp --num-samples 2 5 10 --no-fused-k)
   TRAIN=()  # LIBERO scale: 210 rollouts × 104 steps × 2048-d, 16-config grid
   NAME=latency_full
 fi

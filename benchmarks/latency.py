@@ -12,17 +12,29 @@ Variants, all ``jax.jit``-ed with the model state as an argument (as openpi's ``
 - ``fused_<mlp|lstm>``: the same jitted step with a detector: features + aggregation + the
   detector's streaming step + the CP band compare, one call (what the server runs);
 - ``separate_<mlp|lstm>``: ``features``, then the monitor as a second jitted call on its output;
-- ``samples_k<K>``: K action samples from the vmapped sampler (``openpi_hooks.features.sample_k``);
+- ``samples_k<K>``: K action samples (``openpi_hooks.features.sample_k``, K in ``--num-samples``; π0: the
+  sampler vmapped over K keys; π0-FAST: one batched decode over K rows, prefix once);
+- ``samples_k<K>_vmap`` (π0-FAST, largest K): the single-call sampler vmapped over the keys, the
+  implementation ``sample_k`` replaced — the before of the same run;
+- ``prefix``: the prefix pass alone (images + prompt through the VLM): the part K samples share;
 - ``fused_<mlp|lstm>_k<K>``: the fused step with ``num_samples=K`` (the server's sample-consistency path).
+
+Prefix once: the compiled programs' SigLIP convolutions (one per image) and the dots over the prefix
+tokens are listed per program; a K-sample program that computed its prefix K-wide would show them
+with K times the rows. The paper's K = 10 figures (+152 % π0, +221 % π0-FAST: RTX 3090, vmap + jit)
+are printed beside ours.
 
 Timings are A/B interleaved (:func:`benchmarks.common.interleaved`), batch 1, medians after the
 first (compiling) call and ``--warmup`` rounds. The monitor step alone is timed too, with many
 more repetitions: at full size on a CPU a policy call's run-to-run spread is far larger than the
 monitor, so the difference of two medians cannot resolve it, while the step alone can.
 
-Full size: the parameters are created directly in ``--param-dtype`` (bf16 by default, the dtype
-openpi's ``policy_config`` restores checkpoints in for inference) as fan-in-scaled random normals,
-from the abstract model (``nnx.eval_shape``), so a 3.24 B-parameter π0 needs 6.5 GB, not 13 + 6.5.
+Full size: the parameters are created directly in ``--param-dtype`` (bf16 on an accelerator, the dtype
+openpi's ``policy_config`` restores checkpoints in for inference; f32 on a CPU) as fan-in-scaled random
+normals, from the abstract model (``nnx.eval_shape``), so a 3.24 B-parameter π0 needs 6.5 GB, not 13 + 6.5.
+With f32 parameters on a CPU, π0-FAST also computes in f32 (``--compute-dtype``): its layers cast each
+weight to the activation dtype at every use, so bf16 activations would re-round all 2.9 B weights at every
+decode step.
 """
 
 from __future__ import annotations
@@ -31,9 +43,10 @@ import contextlib
 import dataclasses
 import functools
 import gc
+from pathlib import Path
+import re
 import resource
 import time
-from pathlib import Path
 from typing import Literal
 
 import flax.nnx as nnx
@@ -49,7 +62,8 @@ Detector = Literal["mlp", "lstm"]
 
 NUM_FLOW_STEPS = 10  # the paper's π0 setting
 FAST_CAP_ACCELERATOR = 256  # the paper's π0-FAST decoding budget
-FAST_CAP_CPU_FULL = 32  # a full π0-FAST decode step costs ~0.5 s on 2 CPU cores
+FAST_CAP_CPU_FULL = 8  # full π0-FAST on 2 CPU cores: ~50 s of prefix, then seconds per decode step
+PAPER_K10_PCT = {"pi0": 152.0, "pi0_fast": 221.0}  # 10 samples vs 1, the paper's footnote (RTX 3090)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,11 +77,15 @@ class Args:
     num_steps: int = NUM_FLOW_STEPS
     """π0 flow-matching steps"""
     fast_decoding_steps: int | None = None
-    """π0-FAST decoding cap; default 256, or 32 for --size full on a CPU"""
-    num_samples: int = 10
-    """K for figure 2 (0 skips it)"""
+    """π0-FAST decoding cap; default 256, or 8 for --size full on a CPU"""
+    num_samples: tuple[int, ...] = (2, 5, 10)
+    """K values for figure 2 (none skips it)"""
     fused_k: bool = True
-    """also time the fused step with num_samples=K (the server's sample-consistency path)"""
+    """also time the fused step with num_samples = the largest K (the server's sample-consistency path)"""
+    vmap_baseline: bool = True
+    """π0-FAST: also time the vmapped single-call sampler at the largest K (what sample_k used to run)"""
+    prefix: bool = True
+    """also time the prefix pass alone (what the K samples share)"""
     separate: bool = True
     """also time the monitor as a second jitted call after the feature-emitting policy"""
     warmup: int = 1
@@ -79,6 +97,9 @@ class Args:
     """full size only: dtype of the random parameters; auto = bfloat16 (openpi's inference dtype) on an
     accelerator, float32 on a CPU, where XLA upcasts every bf16 weight to f32 inside the program (full
     π0: 6.0 GiB of bf16 arguments + 10.4 GiB of temporaries, vs 12.1 + 0.7 GiB with f32 parameters)"""
+    compute_dtype: Literal["auto", "bfloat16", "float32"] = "auto"
+    """full size only: the config's dtype (activations, KV cache); auto = float32 for π0-FAST with float32
+    parameters, else the config's default (bfloat16; π0 keeps it, as in its recorded full-size run)"""
     seed: int = 0
     name: str | None = None
     """output file stem; default ``latency`` (tiny) or ``latency_full``"""
@@ -87,7 +108,8 @@ class Args:
 # ----------------------------------------------------------------------------- models
 
 
-_RNG_CHUNK = 1 << 24  # elements drawn at once: a 1.2 G-element Gemma MLP weight in one draw needs > 20 GB of f32 temporaries
+# elements drawn at once: a 1.2 G-element Gemma MLP weight in one draw needs > 20 GB of f32 temporaries
+_RNG_CHUNK = 1 << 24
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
@@ -99,12 +121,13 @@ def _normal(key, shape, dtype, std):
         return (jax.random.normal(key, shape, jnp.float32) * std).astype(dtype)
     n = shape[0]
     block = max(d for d in range(1, min(n, max(1, _RNG_CHUNK // row)) + 1) if n % d == 0)  # rows per draw
-    draw = lambda k: (jax.random.normal(k, (block, *shape[1:]), jnp.float32) * std).astype(dtype)  # noqa: E731
+    draw = lambda k: (jax.random.normal(k, (block, *shape[1:]), jnp.float32) * std).astype(dtype)
     return jax.lax.map(draw, jax.random.split(key, n // block)).reshape(shape)
 
 
-def make_model(kind: Kind, size: str, seed: int, param_dtype: str):
-    """(model, config). Full size: openpi's default config, random weights in ``param_dtype``."""
+def make_model(kind: Kind, size: str, seed: int, param_dtype: str, compute_dtype: str | None = None):
+    """(model, config). Full size: openpi's default config (its ``dtype`` set to ``compute_dtype`` when
+    given), random weights in ``param_dtype``."""
     from openpi_hooks import tiny
 
     if size == "tiny":
@@ -112,6 +135,8 @@ def make_model(kind: Kind, size: str, seed: int, param_dtype: str):
     from openpi.models import pi0_config, pi0_fast
 
     cfg = pi0_config.Pi0Config() if kind == "pi0" else pi0_fast.Pi0FASTConfig()
+    if compute_dtype is not None:
+        cfg = dataclasses.replace(cfg, dtype=compute_dtype)
     abstract = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
     graphdef, state = nnx.split(abstract)
     flat = state.flat_state()
@@ -151,7 +176,8 @@ def _rss_gib() -> dict:
                 cur = int(line.split()[1]) / 2**20
     except OSError:
         pass
-    return {"rss_gib": round(cur, 2), "peak_rss_gib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2)}
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    return {"rss_gib": round(cur, 2), "peak_rss_gib": round(peak, 2)}
 
 
 def _jitted_core(mp):
@@ -159,11 +185,37 @@ def _jitted_core(mp):
     return mp.jitted_step
 
 
+def _compile(fn, *args):
+    """``fn.lower(*args).compile()`` (Lowered rebuilds the Observation with ArgInfo leaves, which openpi's
+    runtime type checks refuse)."""
+    from openpi.shared import array_typing as at
+
+    with at.disable_typechecking():
+        return fn.lower(*args).compile()
+
+
+def prefix_ops(hlo: str, prefix_len: int) -> dict:
+    """What of the prefix pass a compiled program holds: its convolutions (SigLIP's patch embedding, one per
+    image) and its dots with ``prefix_len`` rows (the VLM over the prefix tokens, batch 1), as HLO shapes.
+    A program that ran its prefix K-wide would list them with K times the rows (or none with prefix_len)."""
+    convs = re.findall(r"= (\S+?)\{[^}]*\} convolution\(", hlo)
+    dots = [shape for shape in re.findall(r"= (\w+\[[\d,]*\])\{[^}]*\} dot\(", hlo)
+            if re.match(rf"\w+\[(1,)?{prefix_len}[,\]]", shape)]
+    return {"convolutions": sorted(convs), "prefix_dots": len(dots)}
+
+
+def _prefix_len(kind: Kind, prefill_fn, state, obs, cap: int) -> int:
+    """Tokens in the prefix: the KV cache length after the prefix pass (π0-FAST pads it for the decode)."""
+    cache = jax.eval_shape(prefill_fn, state, obs)
+    k_cache = cache[1] if kind == "pi0" else cache[0][1]  # π0: (k, v); π0-FAST: ((idx, k, v), last_logit)
+    return int(k_cache.shape[2]) - (0 if kind == "pi0" else cap)
+
+
 def bench_model(kind: Kind, args: Args) -> dict:
     from openpi.policies import policy as _policy
-    from openpi.shared import array_typing as at
+
     from openpi_hooks import features as hook_features
-    from openpi_hooks import jax_cache, tiny
+    from openpi_hooks import jax_cache, pi0_fast_features, pi0_features, tiny
     from openpi_hooks.policy import MonitoredPolicy
     from safe_jax.monitor import Monitor
 
@@ -171,20 +223,25 @@ def bench_model(kind: Kind, args: Args) -> dict:
     param_dtype = args.param_dtype
     if param_dtype == "auto":
         param_dtype = "float32" if jax.default_backend() == "cpu" else "bfloat16"
-    model, cfg = make_model(kind, args.size, args.seed, param_dtype)
+    compute_dtype = None if args.compute_dtype == "auto" else args.compute_dtype
+    if args.compute_dtype == "auto" and kind == "pi0_fast" and param_dtype == "float32":
+        compute_dtype = "float32"
+    model, cfg = make_model(kind, args.size, args.seed, param_dtype, compute_dtype if args.size == "full" else None)
     jax.block_until_ready(nnx.state(model))
     create_s = time.perf_counter() - t0
     counts = param_counts(model)
     mem_after_create = _rss_gib()
-    print(f"[{kind}/{args.size}] {_count(counts['total'])} params {counts['dtypes']}, created in {create_s:.1f} s, "
-          f"{mem_after_create}", flush=True)
+    print(f"[{kind}/{args.size}] {_count(counts['total'])} params {counts['dtypes']}, compute {cfg.dtype}, "
+          f"created in {create_s:.1f} s, {mem_after_create}", flush=True)
 
     if kind == "pi0":
         sample_kwargs = {"num_steps": args.num_steps}
+        cap = 0
     else:
         cap = args.fast_decoding_steps
         if cap is None:
-            cap = FAST_CAP_CPU_FULL if (args.size == "full" and jax.default_backend() == "cpu") else FAST_CAP_ACCELERATOR
+            on_cpu_full = args.size == "full" and jax.default_backend() == "cpu"
+            cap = FAST_CAP_CPU_FULL if on_cpu_full else FAST_CAP_ACCELERATOR
         sample_kwargs = {"max_decoding_steps": int(cap), "temperature": 0.0}
     obs = tiny.fake_observation(cfg, batch_size=1, seed=args.seed)
     rng = jax.random.key(args.seed + 1)
@@ -199,62 +256,90 @@ def bench_model(kind: Kind, args: Args) -> dict:
     feature_name = feat_policy.feature_set.names[0]
     feature_dim = feat_policy.feature_set.dims()[feature_name]
     monitors = {d: Monitor.random(feature_name, feature_dim, d, seed=args.seed) for d in args.detectors}
+    ks = sorted(set(args.num_samples))
+    k_max = ks[-1] if ks else 0
+    temperature = 1.0  # MonitoredPolicy's default sample temperature (π0-FAST); π0 ignores it
+    k_kwargs = {kk: v for kk, v in sample_kwargs.items() if kk != "temperature"}
 
-    plain = jax.jit(lambda st, r, o: nnx.merge(graphdef, st).sample_actions(r, o, **sample_kwargs))
-    fns: dict[str, callable] = {"plain": lambda: jax.block_until_ready(plain(state, rng, obs))}
-    feat_step = _jitted_core(feat_policy)
-    fns["features"] = lambda: jax.block_until_ready(feat_step(state, rng, obs, None, None))
-    mon_steps = {d: jax.jit(m.step) for d, m in monitors.items()}
-    for d, m in monitors.items():
-        fused = _jitted_core(policy_for(m))
-        s0 = m.init_state()
-        fns[f"fused_{d}"] = (lambda f=fused, m=m, s0=s0: jax.block_until_ready(f(state, rng, obs, m.params, s0)))
-
-        def separate(m=m, s0=s0, ms=mon_steps[d]):
-            out, _ = feat_step(state, rng, obs, None, None)
-            jax.block_until_ready((out, ms(m.params, s0, out["features"][m.feature_name])))
-
-        if args.separate:
-            fns[f"separate_{d}"] = separate
-    k = args.num_samples
-    if k:
-        temperature = 1.0  # MonitoredPolicy's default sample temperature (π0-FAST); π0 ignores it
-        samp = jax.jit(lambda st, r, o: hook_features.sample_k(
-            kind, nnx.merge(graphdef, st), r, o, k, {kk: v for kk, v in sample_kwargs.items() if kk != "temperature"},
-            temperature))
-        fns[f"samples_k{k}"] = lambda: jax.block_until_ready(samp(state, rng, obs))
-        if args.fused_k and args.detectors:
-            d = args.detectors[0]
-            fused_k = _jitted_core(policy_for(monitors[d], num_samples=k))
-            s0k = monitors[d].init_state()
-            fns[f"fused_{d}_k{k}"] = lambda: jax.block_until_ready(fused_k(state, rng, obs, monitors[d].params, s0k))
+    def prefill(st, o):
+        m = nnx.merge(graphdef, st)
+        if kind == "pi0":
+            return pi0_features.prefill(m, o)
+        return pi0_fast_features.prefill(m, o, int(cap))
 
     # π0-FAST programs must compile without the CPU persistent cache (see openpi_hooks.jax_cache)
     fresh = jax_cache.persistent_cache_disabled() if jax_cache.needs_fresh_compile(kind) else contextlib.nullcontext()
     with fresh:
-        # XLA's own memory accounting of the plain program: what bounds the model size on this machine
+        programs = {"plain": jax.jit(lambda st, r, o: nnx.merge(graphdef, st).sample_actions(r, o, **sample_kwargs))}
+        if args.prefix:
+            programs["prefix"] = jax.jit(prefill)
+        for k in ks:
+            programs[f"samples_k{k}"] = jax.jit(lambda st, r, o, k=k: hook_features.sample_k(
+                kind, nnx.merge(graphdef, st), r, o, k, k_kwargs, temperature))
+        if k_max and args.vmap_baseline and kind == "pi0_fast":
+            programs[f"samples_k{k_max}_vmap"] = jax.jit(lambda st, r, o: hook_features.sample_k_vmapped(
+                kind, nnx.merge(graphdef, st), r, o, k_max, k_kwargs, temperature))
+        # compiled once here, timed below; the HLO says what of the prefix each program holds
         t = time.perf_counter()
-        with at.disable_typechecking():  # Lowered rebuilds the Observation with ArgInfo leaves
-            plain_exe = plain.lower(state, rng, obs).compile()
+        exes = {"plain": _compile(programs["plain"], state, rng, obs)}
         compile_plain_s = time.perf_counter() - t
-        ma = plain_exe.memory_analysis()
-        plain_memory_gib = {k: round(getattr(ma, f"{k}_size_in_bytes") / 2**30, 3) for k in ("argument", "temp", "output")} \
-            if ma is not None else None
-        fns["plain"] = lambda: jax.block_until_ready(plain_exe(state, rng, obs))
+        for name, fn in programs.items():
+            if name != "plain":
+                exes[name] = _compile(fn, state, obs) if name == "prefix" else _compile(fn, state, rng, obs)
+        ma = exes["plain"].memory_analysis()
+        plain_memory_gib = None if ma is None else {
+            k: round(getattr(ma, f"{k}_size_in_bytes") / 2**30, 3) for k in ("argument", "temp", "output")}
+
+        fns: dict[str, callable] = {"plain": lambda: jax.block_until_ready(exes["plain"](state, rng, obs))}
+        if "prefix" in exes:
+            fns["prefix"] = lambda: jax.block_until_ready(exes["prefix"](state, obs))
+        feat_step = _jitted_core(feat_policy)
+        fns["features"] = lambda: jax.block_until_ready(feat_step(state, rng, obs, None, None))
+        mon_steps = {d: jax.jit(m.step) for d, m in monitors.items()}
+        for d, m in monitors.items():
+            fused = _jitted_core(policy_for(m))
+            s0 = m.init_state()
+            fns[f"fused_{d}"] = (lambda f=fused, m=m, s0=s0: jax.block_until_ready(f(state, rng, obs, m.params, s0)))
+
+            def separate(m=m, s0=s0, ms=mon_steps[d]):
+                out, _ = feat_step(state, rng, obs, None, None)
+                jax.block_until_ready((out, ms(m.params, s0, out["features"][m.feature_name])))
+
+            if args.separate:
+                fns[f"separate_{d}"] = separate
+        for name, exe in exes.items():
+            if name.startswith("samples_"):
+                fns[name] = lambda exe=exe: jax.block_until_ready(exe(state, rng, obs))
+        hlo_programs = {n: e for n, e in exes.items() if n == "plain" or n.startswith("samples_")}
+        if k_max and args.fused_k and args.detectors:
+            d = args.detectors[0]
+            mk = monitors[d]
+            s0k = mk.init_state()
+            fused_k = _compile(_jitted_core(policy_for(mk, num_samples=k_max)), state, rng, obs, mk.params, s0k)
+            hlo_programs[f"fused_{d}_k{k_max}"] = fused_k
+            fns[f"fused_{d}_k{k_max}"] = lambda: jax.block_until_ready(fused_k(state, rng, obs, mk.params, s0k))
+        prefix_len = _prefix_len(kind, prefill, state, obs, int(cap))
+        prefix_check = {n: prefix_ops(e.as_text(), prefix_len) for n, e in hlo_programs.items()}
+        del hlo_programs
+
         first_call_s = {}
         for name, f in fns.items():
             t = time.perf_counter()
             f()
             first_call_s[name] = time.perf_counter() - t
             print(f"[{kind}/{args.size}] first call {name}: {first_call_s[name]:.2f} s", flush=True)
-        sanity = _sanity(kind, plain_exe(state, rng, obs), feat_step(state, rng, obs, None, None)[0])
+        sanity = _sanity(kind, exes["plain"](state, rng, obs), feat_step(state, rng, obs, None, None)[0])
+        if k_max and kind == "pi0_fast" and f"samples_k{k_max}_vmap" in exes:
+            new, old = exes[f"samples_k{k_max}"](state, rng, obs), exes[f"samples_k{k_max}_vmap"](state, rng, obs)
+            sanity["batched_equals_vmapped_tokens"] = bool(np.array_equal(np.asarray(new), np.asarray(old)))
         timings = common.interleaved(fns, warmup=args.warmup, reps=args.reps)
     mem_after_run = _rss_gib()
 
     feat_vec = feat_step(state, rng, obs, None, None)[0]["features"][feature_name]
     # as in the fused variants, the init state is built outside the timed call
     s0s = {d: monitors[d].init_state() for d in monitors}
-    mon_fns = {d: (lambda d=d: jax.block_until_ready(mon_steps[d](monitors[d].params, s0s[d], feat_vec))) for d in monitors}
+    mon_fns = {d: (lambda d=d: jax.block_until_ready(mon_steps[d](monitors[d].params, s0s[d], feat_vec)))
+               for d in monitors}
     monitor_alone = common.interleaved(mon_fns, warmup=3, reps=args.monitor_reps) if mon_fns else {}
 
     base = timings["plain"]["median_ms"]
@@ -263,6 +348,7 @@ def bench_model(kind: Kind, args: Args) -> dict:
                 for n, t in timings.items() if n != "plain"}
     res = {
         "config": type(cfg).__name__ if args.size == "full" else f"tiny {type(cfg).__name__}",
+        "compute_dtype": str(cfg.dtype),
         "params": counts,
         "create_s": create_s,
         "sample_kwargs": sample_kwargs,
@@ -278,13 +364,33 @@ def bench_model(kind: Kind, args: Args) -> dict:
         "monitor_step_alone_pct_of_plain": {d: 100 * v["median_ms"] / base for d, v in monitor_alone.items()},
         "fusion_saves_ms": {d: timings[f"separate_{d}"]["median_ms"] - timings[f"fused_{d}"]["median_ms"]
                             for d in monitors if f"separate_{d}" in timings},
+        "prefix_len": prefix_len,
+        "prefix_check": prefix_check,
+        "prefix_once": all(v == prefix_check["plain"] for v in prefix_check.values()),
         "sanity": sanity,
         "memory_after_create": mem_after_create,
         "memory_after_run": mem_after_run,
     }
-    if k:
-        res["k_samples"] = {"k": k, "samples_vs_plain_pct": overhead[f"samples_k{k}"]["pct"]}
+    if ks:
+        res["k_samples"] = _k_summary(kind, ks, timings, overhead)
     return res
+
+
+def _k_summary(kind: Kind, ks: list[int], timings: dict, overhead: dict) -> dict:
+    """Figure 2: K samples vs one plain call, the paper's K = 10 figure beside, and where the time goes."""
+    base = timings["plain"]["median_ms"]
+    out = {"ks": ks, "temperature": 1.0, "samples_vs_plain_pct": {str(k): overhead[f"samples_k{k}"]["pct"] for k in ks},
+           "paper_k10_pct": PAPER_K10_PCT[kind]}
+    vmap = [n for n in timings if n.endswith("_vmap")]
+    if vmap:
+        out["vmap_baseline"] = {"variant": vmap[0], "vs_plain_pct": overhead[vmap[0]]["pct"]}
+    if "prefix" in timings:
+        pre = timings["prefix"]["median_ms"]
+        # the prefix is paid once per call by every variant; what remains is the per-sample work
+        out["breakdown_ms"] = {"prefix": pre, "plain_after_prefix": base - pre,
+                               **{f"samples_k{k}_after_prefix": timings[f"samples_k{k}"]["median_ms"] - pre
+                                  for k in ks}}
+    return out
 
 
 def _sanity(kind: str, plain_out, feat_out) -> dict:
@@ -307,16 +413,17 @@ def _sanity(kind: str, plain_out, feat_out) -> dict:
 
 
 def _markdown(figs: dict) -> str:
-    lines = [f"Size **{figs['size']}**, batch 1, A/B interleaved; medians of {figs['reps']} reps after the compiling call "
-             f"and {figs['warmup']} warm-up round(s).", ""]
+    lines = [f"Size **{figs['size']}**, batch 1, A/B interleaved; medians of {figs['reps']} reps after the compiling "
+             f"call and {figs['warmup']} warm-up round(s).", ""]
     for kind, r in figs["models"].items():
         p = r["params"]
         sk = r["sample_kwargs"]
         setting = (f"{sk['num_steps']} flow steps" if kind == "pi0" else
                    f"greedy, decoding cap {sk['max_decoding_steps']} ({r['sanity']['decoded_tokens']} tokens decoded)")
         lines += [f"## {kind} — {r['config']}, {_count(p['total'])} params ({_count(p['siglip'])} SigLIP), "
-                  f"{'/'.join(p['dtypes'])}; {setting}", "",
-                  f"Feature `{r['feature']}` ({r['feature_dim']}-d). Plain run-to-run spread {r['plain_spread_pct']:.1f}%.", "",
+                  f"{'/'.join(p['dtypes'])} params, {r.get('compute_dtype', '?')} compute; {setting}", "",
+                  f"Feature `{r['feature']}` ({r['feature_dim']}-d). "
+                  f"Plain run-to-run spread {r['plain_spread_pct']:.1f}%.", "",
                   "| variant | median ms | min ms | overhead ms | overhead % |", "|---|---|---|---|---|"]
         for name, t in r["timings"].items():
             o = r["overhead_vs_plain"].get(name)
@@ -329,14 +436,40 @@ def _markdown(figs: dict) -> str:
                          f"= {r['monitor_step_alone_pct_of_plain'][d]:.3f}% of plain"
                          + ("" if saves is None else f"; fusion saves {saves:+.2f} ms (separate − fused medians)"))
         if "k_samples" in r:
-            ks = r["k_samples"]
-            lines.append(f"- figure 2: K={ks['k']} vmapped samples vs 1: {ks['samples_vs_plain_pct']:+.0f}% "
-                         f"(paper: +152% π0, +221% π0-FAST)")
+            lines += ["", *_k_markdown(kind, r), ""]
         lines.append(f"- plain program (XLA memory analysis, GiB): {r['plain_program_memory_gib']}; "
-                     f"memory after run: {r['memory_after_run']}; compile plain {r['compile_plain_s']:.1f} s; first calls s: "
-                     + ", ".join(f"{n} {s:.1f}" for n, s in r["first_call_s"].items()))
+                     f"memory after run: {r['memory_after_run']}; compile plain {r['compile_plain_s']:.1f} s; "
+                     "first calls s: " + ", ".join(f"{n} {s:.1f}" for n, s in r["first_call_s"].items()))
         lines.append("")
     return "\n".join(lines)
+
+
+def _k_markdown(kind: str, r: dict) -> list[str]:
+    ks = r["k_samples"]
+    lines = [f"Figure 2 — K action samples (temperature {ks['temperature']}) vs one plain call; the paper: "
+             f"K = 10 only, +{ks['paper_k10_pct']:.0f}% (RTX 3090, vmap + jit).", "",
+             "| K | samples ms | overhead vs plain | paper |", "|---|---|---|---|"]
+    for k in ks["ks"]:
+        t = r["timings"][f"samples_k{k}"]["median_ms"]
+        paper = f"+{ks['paper_k10_pct']:.0f}%" if k == 10 else "—"
+        lines.append(f"| {k} | {t:.2f} | {ks['samples_vs_plain_pct'][str(k)]:+.0f}% | {paper} |")
+    lines.append("")
+    if "vmap_baseline" in ks:
+        v = ks["vmap_baseline"]
+        same = r["sanity"].get("batched_equals_vmapped_tokens")
+        lines.append(f"- before (`{v['variant']}`, the vmapped single-call sampler, same run): "
+                     f"{v['vs_plain_pct']:+.0f}%"
+                     + ("" if same is None else f"; batched and vmapped tokens identical: {same}"))
+    if "breakdown_ms" in ks:
+        b = ks["breakdown_ms"]
+        lines.append(f"- breakdown: prefix pass alone {b['prefix']:.2f} ms; "
+                     f"plain − prefix {b['plain_after_prefix']:.2f} ms; "
+                     + ", ".join(f"K={k} − prefix {b[f'samples_k{k}_after_prefix']:.2f} ms" for k in ks["ks"]))
+    once = "yes" if r["prefix_once"] else "NO"
+    lines.append(f"- prefix once (compiled HLO, prefix = {r['prefix_len']} tokens): {once} — "
+                 + "; ".join(f"{n}: {len(v['convolutions'])} convolutions {sorted(set(v['convolutions']))}, "
+                             f"{v['prefix_dots']} dots over the prefix rows" for n, v in r["prefix_check"].items()))
+    return lines
 
 
 def _count(n: int) -> str:
@@ -344,8 +477,8 @@ def _count(n: int) -> str:
 
 
 def main(args: Args) -> dict:
-    if args.reps < 1 or args.warmup < 0 or args.num_samples < 0 or args.monitor_reps < 1:
-        raise ValueError("reps and monitor_reps must be >= 1; warmup and num_samples >= 0")
+    if args.reps < 1 or args.warmup < 0 or args.monitor_reps < 1 or any(k < 1 for k in args.num_samples):
+        raise ValueError("reps and monitor_reps must be >= 1, warmup >= 0, and every num_samples K >= 1")
     if not args.models:
         raise ValueError("--models names no model")
     figs = {"size": args.size, "backend": jax.default_backend(), "warmup": args.warmup, "reps": args.reps,

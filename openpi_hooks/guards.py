@@ -8,8 +8,9 @@ checks turn it into an error that names what changed.
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Iterable
+import inspect
+
 from safe_jax.errors import SafeJaxError
 
 

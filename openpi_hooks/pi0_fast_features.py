@@ -147,6 +147,14 @@ def _prefill(model: _pi0_fast.Pi0FAST, observation: _model.Observation, max_deco
     )
 
 
+def prefill(model: _pi0_fast.Pi0FAST, observation: _model.Observation, max_decoding_steps: int):
+    """The prefix pass alone, for timing breakdowns: the KV cache (sized for ``max_decoding_steps``) and
+    the logits of the last prefix position."""
+    _check_args(model, max_decoding_steps)
+    pre = _prefill(model, observation, max_decoding_steps)
+    return pre.kv_cache, pre.last_logit
+
+
 def _decode_mask(pre: _Prefill, step, max_decoding_steps: int) -> DecodeMask:
     """openpi's attention mask of decode step ``step``: the valid prefix and the tokens decoded so far."""
     span = jnp.arange(pre.prefill_size + max_decoding_steps)[None, None, :]

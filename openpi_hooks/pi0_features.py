@@ -16,13 +16,20 @@ from __future__ import annotations
 import einops
 import jax
 import jax.numpy as jnp
-
+from jaxtyping import Array, Float, Key
 from openpi.models import model as _model
 from openpi.models import pi0 as _pi0
+
 from openpi_hooks import guards
 
 SOURCE = "pi0/pre_velocity"
 AXES = ("diff", "hori")
+# Shapes (jaxtyping; b batch, h action horizon, a action dim, s flow steps, w width). Named here: ruff reads a
+# string inside an annotation as a forward reference (F722).
+Rng = Key[Array, ""]
+Noise = Float[Array, "b h a"]
+Actions = Float[Array, "b h a"]
+PreVelocity = Float[Array, "b s h w"]
 
 
 def check_model(model) -> None:
@@ -33,7 +40,9 @@ def check_model(model) -> None:
     guards.require_attrs(
         model, ["embed_prefix", "embed_suffix", "PaliGemma", "action_out_proj", "action_horizon", "action_dim"], "Pi0"
     )
-    guards.require_params(type(model).sample_actions, ["rng", "observation", "num_steps", "noise"], "Pi0.sample_actions")
+    guards.require_params(
+        type(model).sample_actions, ["rng", "observation", "num_steps", "noise"], "Pi0.sample_actions"
+    )
     guards.require_params(type(model).embed_suffix, ["obs", "noisy_actions", "timestep"], "Pi0.embed_suffix")
 
 
@@ -41,14 +50,29 @@ def feature_width(model) -> int:
     return int(model.action_out_proj.in_features)
 
 
+def _prefix(model: _pi0.Pi0, observation: _model.Observation):
+    """openpi's prefix pass (images + prompt through the VLM), op for op: (prefix mask, KV cache, token dtype)."""
+    prefix_tokens, prefix_mask, prefix_ar_mask = model.embed_prefix(observation)
+    prefix_attn_mask = _pi0.make_attn_mask(prefix_mask, prefix_ar_mask)
+    positions = jnp.cumsum(prefix_mask, axis=1) - 1
+    _, kv_cache = model.PaliGemma.llm([prefix_tokens, None], mask=prefix_attn_mask, positions=positions)
+    return prefix_mask, kv_cache, prefix_tokens.dtype
+
+
+def prefill(model: _pi0.Pi0, observation: _model.Observation):
+    """The prefix pass alone (preprocessing included), for timing breakdowns: the KV cache the flow loop reads."""
+    check_model(model)
+    return _prefix(model, _model.preprocess_observation(None, observation, train=False))[1]
+
+
 def sample_actions_with_features(
     model: _pi0.Pi0,
-    rng: jax.Array,
+    rng: Rng | None,
     observation: _model.Observation,
     *,
     num_steps: int = 10,
-    noise: jax.Array | None = None,
-) -> tuple[jax.Array, dict[str, jax.Array]]:
+    noise: Noise | None = None,
+) -> tuple[Actions, dict[str, PreVelocity]]:
     """Returns ``(actions [B, H, a], {"pre_velocity": [B, num_steps, H, width]})``.
 
     ``num_steps`` must be a Python int (the feature buffer has a static shape)."""
@@ -62,13 +86,10 @@ def sample_actions_with_features(
     if noise is None:
         noise = jax.random.normal(rng, (batch_size, self.action_horizon, self.action_dim))
 
-    prefix_tokens, prefix_mask, prefix_ar_mask = self.embed_prefix(observation)
-    prefix_attn_mask = _pi0.make_attn_mask(prefix_mask, prefix_ar_mask)
-    positions = jnp.cumsum(prefix_mask, axis=1) - 1
-    _, kv_cache = self.PaliGemma.llm([prefix_tokens, None], mask=prefix_attn_mask, positions=positions)
+    prefix_mask, kv_cache, feat_dtype = _prefix(self, observation)
 
     width = feature_width(self)
-    feats0 = jnp.zeros((batch_size, num_steps, self.action_horizon, width), dtype=prefix_tokens.dtype)
+    feats0 = jnp.zeros((batch_size, num_steps, self.action_horizon, width), dtype=feat_dtype)
 
     def step(carry):
         x_t, time, i, feats = carry

@@ -10,8 +10,8 @@ pytest.importorskip("openpi")
 import flax.nnx as nnx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-
 from openpi.shared import nnx_utils  # noqa: E402
+
 from openpi_hooks import features as hook_features  # noqa: E402
 from openpi_hooks import guards, pi0_fast_features, pi0_features, tiny  # noqa: E402
 
@@ -52,7 +52,8 @@ def test_pi0_actions_bit_identical_to_openpi(pi0):
         assert feats["pre_velocity"].shape == (1, 10, cfg.action_horizon, 64)
     # and the RNG matters (a hook ignoring it would also be "identical" for one seed)
     obs = tiny.fake_observation(cfg)
-    assert not np.array_equal(np.asarray(hook(state, jax.random.key(0), obs)[0]), np.asarray(hook(state, jax.random.key(1), obs)[0]))
+    a0, a1 = (np.asarray(hook(state, jax.random.key(seed), obs)[0]) for seed in (0, 1))
+    assert not np.array_equal(a0, a1)
 
 
 def test_pi0_features_reintegrate_to_actions(pi0):
@@ -123,7 +124,8 @@ def test_fast_mask_stops_after_eos(fast):
     assert hits.size, tokens2
     first = hits[0]
     assert first <= 3 and mask[: first + 1].all() and not mask[first + 1 :].any(), (tokens2, mask)
-    fs = hook_features.FeatureSet.create("pi0_fast", ("pi0fast/pre_logits:token=last", "pi0fast/encoded:token=mean"), 64)
+    names = ("pi0fast/pre_logits:token=last", "pi0fast/encoded:token=mean")
+    fs = hook_features.FeatureSet.create("pi0_fast", names, 64)
     agg = hook_features.aggregate(fs, feats)
     pre = np.asarray(feats["pre_logits"][0], np.float32)
     np.testing.assert_array_equal(np.asarray(agg[fs.names[0]][0]), pre[first])
@@ -186,7 +188,9 @@ def test_guards_name_the_problem(pi0):
     with pytest.raises(TypeError, match="Pi0"):
         pi0_features.sample_actions_with_features(object(), jax.random.key(0), tiny.fake_observation(cfg))
     with pytest.raises(ValueError, match="num_steps"):
-        pi0_features.sample_actions_with_features(model, jax.random.key(0), tiny.fake_observation(cfg), num_steps=jnp.int32(5))
+        pi0_features.sample_actions_with_features(
+            model, jax.random.key(0), tiny.fake_observation(cfg), num_steps=jnp.int32(5)
+        )
 
     def changed(self, rng, observation, *, steps=10):  # an upstream signature drift
         return None
