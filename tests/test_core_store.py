@@ -10,8 +10,8 @@ from safe_jax import store as S
 
 def _episode(task=0, ep=0, T=5, d=4, success=True, feat="f:token=mean"):
     rng = np.random.default_rng(task * 100 + ep)
-    meta = dict(task_id=task, task_name=f"t{task}", instruction="do it", episode_index=ep,
-                init_state_index=ep, success=success, seed=7, policy={"name": "test"})
+    meta = {"task_id": task, "task_name": f"t{task}", "instruction": "do it", "episode_index": ep,
+            "init_state_index": ep, "success": success, "seed": 7, "policy": {"name": "test"}}
     arrays = {"env_step": np.arange(T) * 5, "actions": rng.normal(size=(T, 3, 7)).astype(np.float32),
               f"feature/{feat}": rng.normal(size=(T, d)).astype(np.float32)}
     return meta, arrays
@@ -183,8 +183,8 @@ def test_merge_can_keep_only_chosen_features(tmp_path):
 def test_store_is_readable_with_numpy_alone(tmp_path):
     """The documented format: a foreign writer (plain numpy + json) produces a valid store."""
     (tmp_path / "episodes").mkdir()
-    meta = dict(task_id=2, task_name="x", instruction="y", episode_index=0, init_state_index=0,
-                success=False, seed=0, schema_version=1, key="robotlog_0001")
+    meta = {"task_id": 2, "task_name": "x", "instruction": "y", "episode_index": 0, "init_state_index": 0,
+            "success": False, "seed": 0, "schema_version": 1, "key": "robotlog_0001"}
     np.savez_compressed(tmp_path / "episodes" / "robotlog_0001.npz", env_step=np.arange(3),
                         actions=np.zeros((3, 1, 7)), **{"feature/openvla:token=last": np.ones((3, 5))},
                         __meta__=np.array(json.dumps(meta)))
