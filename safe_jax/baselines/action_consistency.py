@@ -19,10 +19,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from safe_jax.baselines.common import Actions, EnvSteps, Samples, StepMask, StepScores
+
 RBF_BANDWIDTH = 1.0
 
 
-def strides_from_env_steps(env_steps: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def strides_from_env_steps(env_steps: EnvSteps, mask: StepMask) -> np.ndarray:
     """``s_t = e_t − e_{t−1}`` per step (0 at t = 0 and at padding)."""
     env_steps = np.asarray(env_steps, np.int64)
     s = np.zeros(env_steps.shape, np.int32)
@@ -93,8 +95,8 @@ def _step_ok(mask: np.ndarray) -> np.ndarray:
     return ok
 
 
-def stac_scores(samples: np.ndarray, env_steps: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """STAC per step, ``[N, T]``."""
+def stac_scores(samples: Samples, env_steps: EnvSteps, mask: StepMask) -> StepScores:
+    """STAC per step."""
     samples = np.asarray(samples, np.float32)
     if samples.ndim != 5 or samples.shape[2] < 2:
         raise ValueError(f"STAC needs samples [N, T, K>=2, H, a], got {samples.shape}")
@@ -103,8 +105,8 @@ def stac_scores(samples: np.ndarray, env_steps: np.ndarray, mask: np.ndarray) ->
     return np.asarray(_stac(samples, s, _step_ok(mask)))
 
 
-def stac_single_scores(actions: np.ndarray, env_steps: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """STAC-Single per step, ``[N, T]``."""
+def stac_single_scores(actions: Actions, env_steps: EnvSteps, mask: StepMask) -> StepScores:
+    """STAC-Single per step."""
     actions = np.asarray(actions, np.float32)
     if actions.ndim != 4:
         raise ValueError(f"STAC-Single needs actions [N, T, H, a], got {actions.shape}")
@@ -113,7 +115,7 @@ def stac_single_scores(actions: np.ndarray, env_steps: np.ndarray, mask: np.ndar
     return np.asarray(_stac_single(actions, s, _step_ok(mask)))
 
 
-def has_overlap(horizon: int, env_steps: np.ndarray | None, mask: np.ndarray) -> bool:
+def has_overlap(horizon: int, env_steps: EnvSteps | None, mask: StepMask) -> bool:
     """Whether consecutive chunks overlap anywhere (needs H > stride for some step)."""
     if env_steps is None or horizon <= 1:
         return False

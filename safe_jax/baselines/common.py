@@ -12,7 +12,27 @@ from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import ArrayLike, Bool, Float, Int
 import numpy as np
+
+# Shapes shared by the baseline scorers (jaxtyping; n rollouts, t steps, m compacted train steps,
+# e compacted eval steps, d feature dim, k samples, h chunk horizon, a action dim, g configs).
+# Named rather than inline: ruff reads a string inside an annotation as a forward reference (F722).
+StepScores = Float[np.ndarray, "n t"]  # 0 at padded steps
+PaddedScores = Float[ArrayLike, "n t"]
+Labels = Int[ArrayLike, " n"]
+StepLabels = Int[np.ndarray, " m"]
+SideWeights = Float[np.ndarray, "2 m"]
+StepMask = Bool[ArrayLike, "n t"]
+EnvSteps = Int[ArrayLike, "n t"]
+TrainSteps = Float[ArrayLike, "m d"]
+TrainSide = Int[ArrayLike, " m"]  # 0 = step of a successful rollout, 1 = of a failed one
+EvalSteps = Float[ArrayLike, "e d"]
+EvalScores = Float[np.ndarray, " e"]
+GridEvalScores = Float[np.ndarray, "g e"]
+Samples = Float[ArrayLike, "n t k h a"]
+Actions = Float[ArrayLike, "n t h a"]
+StepSamples = Float[ArrayLike, "e k h a"]  # K sampled chunks per (compacted) step
 
 # Rows of eval vectors processed at once by the distance scorers. 512 rows against ~100k
 # train vectors is a [512, 100k] float32 block (~200 MB) per intermediate: big enough for
@@ -20,7 +40,7 @@ import numpy as np
 DEFAULT_CHUNK = 512
 
 
-def cumsum_scores(scores: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def cumsum_scores(scores: PaddedScores, mask: StepMask) -> StepScores:
     """Cumulative sum over time of the valid steps (padded steps contribute 0)."""
     s = np.where(mask, scores, 0.0)
     return np.cumsum(s, axis=1, dtype=np.float64).astype(np.float32) * mask
@@ -41,13 +61,13 @@ def scatter(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def step_side(labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def step_side(labels: Labels, mask: StepMask) -> StepLabels:
     """Per valid step, the rollout's label (0 success, 1 failure), compacted like :func:`compact`."""
     lab = np.broadcast_to(np.asarray(labels)[:, None], mask.shape)
     return lab[mask.astype(bool)].astype(np.int32)
 
 
-def side_weights(side: np.ndarray) -> np.ndarray:
+def side_weights(side: TrainSide) -> SideWeights:
     """``[2, M]`` float32 indicator of (success, failure) membership of each train step."""
     return np.stack([side == 0, side == 1]).astype(np.float32)
 
@@ -78,7 +98,7 @@ def _mapped(fn):
 
 def concat_evals(arrays: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -> tuple[np.ndarray, list[int]]:
     """Compact several eval splits into one array (one scoring pass) and remember the cuts."""
-    parts = [compact(a, m) for a, m in zip(arrays, masks)]
+    parts = [compact(a, m) for a, m in zip(arrays, masks, strict=True)]
     cuts = list(np.cumsum([p.shape[0] for p in parts])[:-1])
     return np.concatenate(parts), cuts
 
@@ -86,4 +106,4 @@ def concat_evals(arrays: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -> t
 def split_scatter(values: np.ndarray, cuts: list[int], masks: Sequence[np.ndarray]) -> list[np.ndarray]:
     """Inverse of :func:`concat_evals` for per-step values (the leading axis after any grid axes
     is steps when ``values`` is ``[M]``; for ``[G, M]`` pass ``values.T``-style via callers)."""
-    return [scatter(v, m) for v, m in zip(np.split(values, cuts), masks)]
+    return [scatter(v, m) for v, m in zip(np.split(values, cuts), masks, strict=True)]

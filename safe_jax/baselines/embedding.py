@@ -11,14 +11,23 @@ rollout, 1 = of a failed one), ``eval_x [M_eval, D]``; outputs are per eval step
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from safe_jax.baselines.common import DEFAULT_CHUNK, map_chunks, side_weights
+from safe_jax.baselines.common import (
+    DEFAULT_CHUNK,
+    EvalScores,
+    EvalSteps,
+    GridEvalScores,
+    TrainSide,
+    TrainSteps,
+    map_chunks,
+    side_weights,
+)
 
 MAHALANOBIS_RIDGE = 1e-4
 
@@ -42,8 +51,8 @@ def _weighted_mean_cov(x: jnp.ndarray, w: jnp.ndarray) -> tuple[jnp.ndarray, jnp
 
 
 def mahalanobis_scores(
-    train_x: np.ndarray, train_side: np.ndarray, eval_x: np.ndarray, *, chunk: int = DEFAULT_CHUNK
-) -> np.ndarray:
+    train_x: TrainSteps, train_side: TrainSide, eval_x: EvalSteps, *, chunk: int = DEFAULT_CHUNK
+) -> EvalScores:
     """``sqrt((x-μ_s)ᵀ pinv(Σ_s + 1e-4 I)(x-μ_s))`` for s = succ minus the same for s = fail."""
     _check_sides(train_side)
     x = jnp.asarray(train_x, jnp.float32)
@@ -69,14 +78,14 @@ def _mahalanobis_rows(rows, mu, prec):  # [c, D] -> [c]
 
 
 def knn_scores(
-    train_x: np.ndarray,
-    train_side: np.ndarray,
-    eval_x: np.ndarray,
+    train_x: TrainSteps,
+    train_side: TrainSide,
+    eval_x: EvalSteps,
     ks: Sequence[int] = (1, 5, 10),
     *,
     metric: str = "euclidean",
     chunk: int = DEFAULT_CHUNK,
-) -> np.ndarray:
+) -> GridEvalScores:
     """Mean distance to the k nearest train steps of each side, succ minus fail, for every k.
 
     ``metric``: "euclidean" (‖x−y‖) or "cosine" (1 − cos(x, y)). Returns ``[len(ks), M_eval]``.
@@ -156,15 +165,15 @@ def _fit_side(x, w, vecs, mu, key, *, dim, n_clusters, iters):
 
 
 def pca_kmeans_scores(
-    train_x: np.ndarray,
-    train_side: np.ndarray,
-    eval_x: np.ndarray,
+    train_x: TrainSteps,
+    train_side: TrainSide,
+    eval_x: EvalSteps,
     grid: Sequence[tuple[int, int]] = ((32, 16),),
     *,
     seed: int = 0,
     iters: int = 50,
     chunk: int = DEFAULT_CHUNK,
-) -> np.ndarray:
+) -> GridEvalScores:
     """Distance to the nearest k-means centre in PCA space, succ minus fail, per (dim, clusters).
 
     Each side gets **its own** PCA (fit on that side's steps) and its own clusters, and an eval
@@ -199,6 +208,7 @@ def pca_kmeans_scores(
 
 def _pca_kmeans_rows(rows, mu, basis, centers):  # [c, D] -> [c]
     z = jnp.einsum("scd,sdk->sck", rows[None] - mu[:, None], basis)  # [2, c, dim]
-    d2 = (z * z).sum(-1)[..., None] + (centers * centers).sum(-1)[:, None, :] - 2 * jnp.einsum("sck,smk->scm", z, centers)
+    cross = jnp.einsum("sck,smk->scm", z, centers)
+    d2 = (z * z).sum(-1)[..., None] + (centers * centers).sum(-1)[:, None, :] - 2 * cross
     d = jnp.sqrt(jnp.maximum(d2.min(-1), 0.0))
     return d[0] - d[1]

@@ -20,17 +20,17 @@ with the train split's per-dimension mean / std.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import dataclasses
 import functools
-from collections.abc import Sequence
 
+from flax import nnx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import nnx
 
-from safe_jax.baselines.common import DEFAULT_CHUNK, map_chunks
+from safe_jax.baselines.common import DEFAULT_CHUNK, EvalSteps, TrainSide, TrainSteps, map_chunks
 
 METHODS = ("rnd", "logpzo")
 
@@ -82,7 +82,8 @@ def _ood_score(method, graphdef, params, target, x):
     net = nnx.merge(graphdef, params)
     if method == "rnd":
         return ((net(x) - target(x)) ** 2).mean(-1)
-    v = net(jnp.concatenate([x, jnp.broadcast_to(_time_features(jnp.zeros(())), x.shape[:-1] + (N_TIME_FEATURES,))], -1))
+    t0 = jnp.broadcast_to(_time_features(jnp.zeros(())), x.shape[:-1] + (N_TIME_FEATURES,))
+    v = net(jnp.concatenate([x, t0], -1))
     return ((x + v) ** 2).sum(-1)
 
 
@@ -103,7 +104,8 @@ def side_index_tables(side: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     idx = [np.nonzero(side == s)[0] for s in (0, 1)]
     counts = np.array([len(i) for i in idx], np.int32)
     if counts.min() == 0:
-        raise ValueError(f"learned OOD baselines need train steps of both successes and failures; got {counts.tolist()}")
+        raise ValueError(
+            f"learned OOD baselines need train steps of both successes and failures; got {counts.tolist()}")
     m = counts.max()
     table = np.stack([np.resize(i, m) for i in idx]).astype(np.int32)
     return table, counts
@@ -135,17 +137,18 @@ def _train(method, graphdef, tgraph, params0, tparams, x, table, counts, sides, 
 
 def learned_ood_scores(
     method: str,
-    train_x: np.ndarray,
-    train_side: np.ndarray,
-    eval_x: np.ndarray,
+    train_x: TrainSteps,
+    train_side: TrainSide,
+    eval_x: EvalSteps,
     lrs: Sequence[float] = (1e-3,),
-    cfg: OODConfig = OODConfig(),
+    cfg: OODConfig | None = None,
     *,
     chunk: int = DEFAULT_CHUNK,
     return_losses: bool = False,
 ):
     """``f_succ − f_fail`` per eval step for each learning rate -> ``[len(lrs), M_eval]``
     (and the per-member training losses ``[2·len(lrs), steps]`` if ``return_losses``)."""
+    cfg = OODConfig() if cfg is None else cfg
     train_x = np.asarray(train_x, np.float32)
     table, counts = side_index_tables(np.asarray(train_side))
     mean = train_x.mean(0)
@@ -174,7 +177,8 @@ def learned_ood_scores(
         target = nnx.merge(tgraph, tparams)
         return jax.vmap(lambda p: _ood_score(method, graphdef, p, target, z))(params).T
 
-    s = map_chunks(rows_fn, np.asarray(eval_x, np.float32), params, tparams, jnp.asarray(mean), jnp.asarray(std), chunk=chunk)
+    s = map_chunks(rows_fn, np.asarray(eval_x, np.float32), params, tparams, jnp.asarray(mean), jnp.asarray(std),
+                   chunk=chunk)
     s = s.T  # [G, M]
     out = s[:n_lr] - s[n_lr:]
     return (out, np.asarray(losses)) if return_losses else out

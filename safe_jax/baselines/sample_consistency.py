@@ -27,6 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from safe_jax.baselines.common import EvalScores, GridEvalScores, StepSamples
+
 # LIBERO / openpi 7-D end-effector actions: [dx, dy, dz, droll, dpitch, dyaw, gripper]
 ACTION_GROUPS = {
     "action": None,
@@ -37,8 +39,8 @@ ACTION_GROUPS = {
 GROUPED_ACTION_DIM = 7
 
 
-def total_variation(samples: np.ndarray, group: str = "action") -> np.ndarray:
-    """``trace(cov)`` over the K samples of each step for one action group -> ``[M]``."""
+def total_variation(samples: StepSamples, group: str = "action") -> EvalScores:
+    """``trace(cov)`` over the K samples of each step for one action group."""
     samples = np.asarray(samples, np.float32)
     if samples.ndim != 4:
         raise ValueError(f"samples must be [M, K, H, a], got {samples.shape}")
@@ -117,8 +119,8 @@ def _cluster_entropy(x: jnp.ndarray, deltas: jnp.ndarray) -> jnp.ndarray:
     return -(jnp.where(p > 0, p * jnp.log(jnp.where(p > 0, p, 1.0)), 0.0)).sum(-1)
 
 
-def cluster_entropy(samples: np.ndarray, deltas: Sequence[float]) -> np.ndarray:
-    """Entropy of Ward clusters of the K flattened chunks at each threshold -> ``[len(deltas), M]``."""
+def cluster_entropy(samples: StepSamples, deltas: Sequence[float]) -> GridEvalScores:
+    """Entropy of Ward clusters of the K flattened chunks at each threshold (one row per delta)."""
     samples = np.asarray(samples, np.float32)
     if samples.ndim != 4 or samples.shape[1] < 2:
         raise ValueError(f"samples must be [M, K>=2, H, a], got {samples.shape}")

@@ -14,7 +14,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import ArrayLike, Bool, Float
 import numpy as np
+
+from safe_jax.baselines.common import StepMask, StepScores
+
+# Shapes (jaxtyping; n rollouts, t steps, m token slots). Named rather than inline (ruff F722).
+TokenStats = Float[ArrayLike, "n t m"]
+TokenMask = Bool[ArrayLike, "n t m"]
 
 STATS = ("max_prob", "avg_prob", "max_entropy", "avg_entropy")
 
@@ -36,9 +43,9 @@ def _token_scores(logprob, entropy, token_mask):
 
 
 def token_uncertainty_scores(
-    logprob: np.ndarray, entropy: np.ndarray, token_mask: np.ndarray | None, step_mask: np.ndarray
-) -> dict[str, np.ndarray]:
-    """All four token-uncertainty scores, ``{stat: [N, T]}`` (0 at padded steps)."""
+    logprob: TokenStats, entropy: TokenStats, token_mask: TokenMask | None, step_mask: StepMask
+) -> dict[str, StepScores]:
+    """All four token-uncertainty scores by stat (0 at padded steps)."""
     logprob = np.asarray(logprob, np.float32)
     entropy = np.asarray(entropy, np.float32)
     if logprob.shape != entropy.shape or logprob.ndim != 3:
@@ -49,4 +56,4 @@ def token_uncertainty_scores(
         raise ValueError(f"token/mask {np.shape(token_mask)} does not match token/logprob {logprob.shape}")
     out = np.asarray(_token_scores(logprob, entropy, np.asarray(token_mask, bool)))
     out = out * np.asarray(step_mask, bool)[None]
-    return dict(zip(STATS, out.astype(np.float32)))
+    return dict(zip(STATS, out.astype(np.float32), strict=True))
