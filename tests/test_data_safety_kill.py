@@ -98,3 +98,35 @@ def test_kill_at_random_instants(tmp_path):
         proc.stdout.close()
         seen.append(_assert_recovered(tmp_path, target))
     assert all(s in (0, 1, 2) for s in seen)
+
+
+@pytest.mark.slow
+def test_kill_calibrate_inside_its_save(tmp_path):
+    """The issue's case: `safe-jax calibrate` killed while it rewrites its own detector (before, orbax
+    deleted the old checkpoint first: 5 of 6 such kills left no detector). Killed the moment its new
+    copy appears beside the detector, and 20 / 100 ms later: the detector loads every time."""
+    from safe_jax import synthetic
+
+    store = tmp_path / "store"
+    synthetic.write_store(store, synthetic.SyntheticConfig(episodes_per_task=8, dim=8, min_task_len=8, max_task_len=12))
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    cli = [sys.executable, "-m", "safe_jax.cli"]
+    base = tmp_path / "base"
+    subprocess.run([*cli, "train", "--store", str(store), "--out", str(base / "det"), "--epochs", "5", "--lrs", "1e-3",
+                    "--l2s", "1e-2"], env=env, check=True, capture_output=True)
+    for i, delay in enumerate([0.0, 0.02, 0.1]):
+        run = tmp_path / f"run{i}"
+        run.mkdir()
+        target = run / "det"
+        subprocess.run(["cp", "-r", str(base / "det"), str(target)], check=True)
+        proc = subprocess.Popen([*cli, "calibrate", "--detector", str(target), "--store", str(store),
+                                 "--all-successes", "--alpha", "0.1"], env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        while proc.poll() is None and sorted(p.name for p in run.iterdir()) == ["det"]:
+            time.sleep(0.0005)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+        assert proc.returncode == -signal.SIGKILL, "calibrate finished before the kill: the test tested nothing"
+        det = C.load_detector(target)  # old (alpha 0.15) or new (0.1), complete and hash-verified
+        assert det.alpha in (pytest.approx(0.15), pytest.approx(0.1))
