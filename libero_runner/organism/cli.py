@@ -307,14 +307,15 @@ summary_main = _stage(run_summary, Summary)
 # Stages as records, so `organism --help` and `summary` import nothing heavy (train's configs pull openpi).
 STAGES = {c.name: c for c in (
     Command("expert", "run the scripted expert without cameras and report its success per task",
-            f"{__name__}:expert_main"),
+            "libero_runner.organism.cli:expert_main"),
     Command("demos", "record expert demonstrations (openpi LIBERO observations) into a store",
-            f"{__name__}:demos_main"),
+            "libero_runner.organism.cli:demos_main"),
     Command("train", "behaviour-clone the small π0 on the successful demos of the seen tasks",
             "libero_runner.organism.train_cli:main"),
     Command("rollouts", "run the trained π0 under openpi's LIBERO protocol into a rollout store with features",
-            f"{__name__}:rollouts_main"),
-    Command("summary", "per-task success rates over one or more stores, as markdown", f"{__name__}:summary_main"),
+            "libero_runner.organism.cli:rollouts_main"),
+    Command("summary", "per-task success rates over one or more stores, as markdown",
+            "libero_runner.organism.cli:summary_main"),
 )}
 
 
