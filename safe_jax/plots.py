@@ -8,10 +8,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # headless: files only
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from safe_jax import metrics  # noqa: E402
+from safe_jax import metrics
 
 
 def _finish(fig, path: Path, title_note: str = "") -> Path:
@@ -24,7 +24,9 @@ def _finish(fig, path: Path, title_note: str = "") -> Path:
     return path
 
 
-def score_curves(path, scores, lengths, labels, band, *, alpha: float, names=None, title="", note="", max_rollouts=8) -> Path:
+def score_curves(
+    path, scores, lengths, labels, band, *, alpha: float, names=None, title="", note="", max_rollouts=8
+) -> Path:
     """Example rollouts' failure scores s_t with the CP threshold; a marker at the first flag."""
     scores, lengths, labels = np.asarray(scores), np.asarray(lengths), np.asarray(labels)
     rng = np.random.default_rng(0)

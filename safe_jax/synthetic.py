@@ -40,8 +40,9 @@ class SyntheticConfig:
     seed: int = 0
 
 
-def generate(cfg: SyntheticConfig = SyntheticConfig()):
-    """Yield (meta, arrays) for every episode, deterministically from ``cfg.seed``."""
+def generate(cfg: SyntheticConfig | None = None):
+    """Yield (meta, arrays) for every episode, deterministically from ``cfg.seed`` (default config if None)."""
+    cfg = SyntheticConfig() if cfg is None else cfg
     rng = np.random.default_rng(cfg.seed)
     fail_dir = rng.normal(size=cfg.dim)
     fail_dir /= np.linalg.norm(fail_dir)
@@ -113,7 +114,7 @@ def _orthogonal(v: np.ndarray, u: np.ndarray) -> np.ndarray:
     return v - (v @ u) * u
 
 
-def write_store(root: str | Path, cfg: SyntheticConfig = SyntheticConfig()) -> Path:
+def write_store(root: str | Path, cfg: SyntheticConfig | None = None) -> Path:
     """Write the synthetic set as a rollout store (skips episodes already there)."""
     writer = store_lib.RolloutWriter(root)
     done = writer.done_keys()

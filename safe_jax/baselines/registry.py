@@ -10,9 +10,9 @@ on a batch (no token stats, no samples, no chunk overlap), or None if it can.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 import dataclasses
 import itertools
-from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -43,7 +43,7 @@ class BaselineOptions:
 
     chunk: int = DEFAULT_CHUNK
     kmeans_iters: int = 50
-    ood: ood.OODConfig = ood.OODConfig()
+    ood: ood.OODConfig = dataclasses.field(default_factory=ood.OODConfig)
     seed: int = 0
 
 
@@ -189,7 +189,8 @@ def _pca_kmeans(tx, side, ex, opts):
 
 def _learned(method):
     def fn(tx, side, ex, opts):
-        s = ood.learned_ood_scores(method, tx, side, ex, OOD_LRS, dataclasses.replace(opts.ood, seed=opts.seed), chunk=opts.chunk)
+        cfg = dataclasses.replace(opts.ood, seed=opts.seed)
+        s = ood.learned_ood_scores(method, tx, side, ex, OOD_LRS, cfg, chunk=opts.chunk)
         return [({"lr": lr}, s[i]) for i, lr in enumerate(OOD_LRS)]
 
     return fn
@@ -200,7 +201,8 @@ def _total_var(group):
 
 
 _cluster_entropy = _per_step_eval(
-    lambda s: {(("delta", d),): v for d, v in zip(CLUSTER_DELTAS, sc.cluster_entropy(s, CLUSTER_DELTAS))}, SAMPLES
+    lambda s: {(("delta", d),): v for d, v in zip(CLUSTER_DELTAS, sc.cluster_entropy(s, CLUSTER_DELTAS), strict=True)},
+    SAMPLES,
 )
 
 
@@ -226,18 +228,21 @@ BASELINES: tuple[Baseline, ...] = (
     Baseline("avg_prob", "Avg prob.", _TOKEN, {}, True, False, False, _needs_tokens, _token_score("avg_prob")),
     Baseline("max_entropy", "Max entropy", _TOKEN, {}, True, False, False, _needs_tokens, _token_score("max_entropy")),
     Baseline("avg_entropy", "Avg entropy", _TOKEN, {}, True, False, False, _needs_tokens, _token_score("avg_entropy")),
-    Baseline("mahalanobis", "Mahalanobis dist.", _EMB, {}, True, True, False, _needs_features, _feature_scorer(_mahalanobis)),
+    Baseline("mahalanobis", "Mahalanobis dist.", _EMB, {}, True, True, False, _needs_features,
+             _feature_scorer(_mahalanobis)),
     Baseline("knn_euclidean", "Euclidean dist. k-NN", _EMB, {"k": KNN_KS}, True, True, False, _needs_features,
              _feature_scorer(_knn("euclidean"))),
     Baseline("knn_cosine", "Cosine dist. k-NN", _EMB, {"k": KNN_KS}, True, True, False, _needs_features,
              _feature_scorer(_knn("cosine"))),
     Baseline("pca_kmeans", "PCA-KMeans", _EMB, {"dim": PCA_DIMS, "clusters": PCA_CLUSTERS}, True, True, False,
              _needs_features, _feature_scorer(_pca_kmeans)),
-    Baseline("rnd", "RND", _EMB, {"lr": OOD_LRS}, False, True, False, _needs_features, _feature_scorer(_learned("rnd"))),
+    Baseline("rnd", "RND", _EMB, {"lr": OOD_LRS}, False, True, False, _needs_features,
+             _feature_scorer(_learned("rnd"))),
     Baseline("logpzo", "LogpZO", _EMB, {"lr": OOD_LRS}, False, True, False, _needs_features,
              _feature_scorer(_learned("logpzo"))),
     Baseline("action_var", "Action total var.", _SAMPLE, {}, True, False, True, _needs_samples, _total_var("action")),
-    Baseline("trans_var", "Trans. total var.", _SAMPLE, {}, True, False, True, _needs_grouped_samples, _total_var("trans")),
+    Baseline("trans_var", "Trans. total var.", _SAMPLE, {}, True, False, True, _needs_grouped_samples,
+             _total_var("trans")),
     Baseline("rot_var", "Rot. total var.", _SAMPLE, {}, True, False, True, _needs_grouped_samples, _total_var("rot")),
     Baseline("gripper_var", "Gripper total var.", _SAMPLE, {}, True, False, True, _needs_grouped_samples,
              _total_var("gripper")),
