@@ -7,11 +7,18 @@ Feature names follow :class:`safe_jax.features.FeatureSpec`: ``<source>:<axis>=<
 source                 axes                   what
 =====================  =====================  ==============================================
 ``pi0/pre_velocity``   ``diff``, ``hori``     π0 action-expert output, every flow step
+``pi05/pre_velocity``  ``diff``, ``hori``     π0.5 action-expert output (adaRMS-conditioned on the flow
+                                              time), every flow step
 ``pi0fast/encoded``    ``token``              π0-FAST last layer before ``final_norm``
 ``pi0fast/pre_logits`` ``token``              π0-FAST last layer after ``final_norm``
 =====================  =====================  ==============================================
 
 π0-FAST token aggregation only uses valid tokens (up to and including EOS).
+
+π0.5 (``Pi0`` with ``pi05=True``) runs π0's sampler unchanged: its ``embed_suffix`` returns the
+adaRMS condition that the loop already passes to the expert, so actions stay bit-identical to
+openpi's. It is its own kind (source ``pi05/…``) so a π0 detector is refused on a π0.5 policy:
+same shapes, different network.
 """
 
 from __future__ import annotations
@@ -27,33 +34,38 @@ from openpi.models import pi0_fast as _pi0_fast
 from openpi_hooks import pi0_fast_features, pi0_features
 from safe_jax.features import FeatureSpec
 
-Kind = Literal["pi0", "pi0_fast"]
+Kind = Literal["pi0", "pi05", "pi0_fast"]
+FLOW_KINDS = ("pi0", "pi05")  # kinds sampled by the π0 flow-matching loop
 
 DEFAULT_FEATURES: dict[str, tuple[str, ...]] = {
     "pi0": ("pi0/pre_velocity:hori=mean,diff=last",),
+    "pi05": ("pi05/pre_velocity:hori=mean,diff=last",),
     "pi0_fast": ("pi0fast/pre_logits:token=mean", "pi0fast/encoded:token=last"),
 }
 _SOURCES: dict[str, dict[str, tuple[str, tuple[str, ...]]]] = {
     # source -> (raw key, axis names)
     "pi0": {pi0_features.SOURCE: ("pre_velocity", pi0_features.AXES)},
+    "pi05": {pi0_features.SOURCE_PI05: ("pre_velocity", pi0_features.AXES)},
     "pi0_fast": {src: (key, pi0_fast_features.AXES) for key, src in pi0_fast_features.SOURCES.items()},
 }
 # which sample_actions keyword arguments each sampler understands
-_SAMPLE_KWARGS = {"pi0": ("num_steps", "noise"), "pi0_fast": ("max_decoding_steps", "temperature")}
+_SAMPLE_KWARGS = {
+    "pi0": ("num_steps", "noise"), "pi05": ("num_steps", "noise"), "pi0_fast": ("max_decoding_steps", "temperature")
+}
 
 
 def model_kind(model) -> Kind:
     if isinstance(model, _pi0.Pi0):
-        if getattr(model, "pi05", False):
-            raise NotImplementedError("π0.5 (Pi0 with pi05=True) is not supported by openpi_hooks yet")
-        return "pi0"
+        return "pi05" if getattr(model, "pi05", False) else "pi0"
     if isinstance(model, _pi0_fast.Pi0FAST):
         return "pi0_fast"
     raise TypeError(f"openpi_hooks supports openpi Pi0 and Pi0FAST models, got {type(model).__name__}")
 
 
 def feature_width(model) -> int:
-    return pi0_features.feature_width(model) if model_kind(model) == "pi0" else pi0_fast_features.feature_width(model)
+    if model_kind(model) in FLOW_KINDS:
+        return pi0_features.feature_width(model)
+    return pi0_fast_features.feature_width(model)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,7 +121,7 @@ def sample_with_features(kind: Kind, model, rng, observation, sample_kwargs: dic
     unknown = set(sample_kwargs) - set(_SAMPLE_KWARGS[kind])
     if unknown:
         raise ValueError(f"sample_kwargs {sorted(unknown)} are not understood by the {kind} feature sampler")
-    if kind == "pi0":
+    if kind in FLOW_KINDS:
         return pi0_features.sample_actions_with_features(model, rng, observation, **sample_kwargs)
     return pi0_fast_features.sample_actions_with_features(model, rng, observation, **sample_kwargs, **fast_kwargs)
 

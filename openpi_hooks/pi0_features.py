@@ -23,6 +23,7 @@ from openpi.models import pi0 as _pi0
 from openpi_hooks import guards
 
 SOURCE = "pi0/pre_velocity"
+SOURCE_PI05 = "pi05/pre_velocity"  # the same tensor of a π0.5: the expert output after its adaRMS final norm
 AXES = ("diff", "hori")
 # Shapes (jaxtyping; b batch, h action horizon, a action dim, s flow steps, w width). Named here: ruff reads a
 # string inside an annotation as a forward reference (F722).

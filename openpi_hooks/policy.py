@@ -204,8 +204,8 @@ class MonitoredPolicy(_policy.BasePolicy):
         self._check_signature(inputs)
         self._rng, sample_rng = jax.random.split(self._rng)
         if noise is not None:
-            if self.kind != "pi0":
-                raise ObservationError("noise= is only understood by π0 models")
+            if self.kind not in hook_features.FLOW_KINDS:
+                raise ObservationError("noise= is only understood by π0 / π0.5 models")
             noise = jnp.asarray(noise)
             noise = noise[None] if noise.ndim == 2 else noise
         observation = _model.Observation.from_dict(inputs)
@@ -332,7 +332,7 @@ class MonitoredPolicy(_policy.BasePolicy):
 def _with_signature_defaults(model, kind, sample_kwargs: dict) -> dict:
     """Fill the static sampling sizes from the model's own ``sample_actions`` defaults, so the feature
     sampler runs exactly what ``Policy.infer`` would (a subclass may change them)."""
-    name = "num_steps" if kind == "pi0" else "max_decoding_steps"
+    name = "num_steps" if kind in hook_features.FLOW_KINDS else "max_decoding_steps"
     if name not in sample_kwargs:
         default = inspect.signature(type(model).sample_actions).parameters[name].default
         if not isinstance(default, int):

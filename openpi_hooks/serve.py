@@ -61,7 +61,7 @@ class Default:
 class Tiny:
     """A random-weight tiny model of the real openpi classes with LIBERO transforms (tests, demos)."""
 
-    model: Literal["pi0", "pi0_fast"] = "pi0"
+    model: Literal["pi0", "pi05", "pi0_fast"] = "pi0"
     seed: int = 0
 
 

@@ -1,10 +1,11 @@
-"""Tiny, random-weight π0 / π0-FAST models of the *real* openpi classes, for tests, benchmarks and
+"""Tiny, random-weight π0 / π0.5 / π0-FAST models of the *real* openpi classes, for tests, benchmarks and
 ``policy:tiny`` (no checkpoint and no network needed).
 
 Usage::
 
     from openpi_hooks import tiny
     model, cfg = tiny.make_tiny_pi0(seed=0)           # openpi.models.pi0.Pi0 (SigLIP mu/32, dummy Gemma)
+    model, cfg = tiny.make_tiny_pi05(seed=0)          # the same class with pi05=True (adaRMS expert, no state token)
     model, cfg = tiny.make_tiny_pi0_fast(seed=0)      # openpi.models.pi0_fast.Pi0FAST (w64 d2 Gemma)
     obs = tiny.fake_observation(cfg)                  # a batched openpi Observation for model.sample_actions
     policy = tiny.make_tiny_libero_policy("pi0")      # openpi Policy with LIBERO-style transforms
@@ -52,13 +53,18 @@ TINY_DECODING_STEPS = 16
 # ----------------------------------------------------------------------------- π0
 
 
-def tiny_pi0_config(*, action_dim: int = 8, action_horizon: int = 10, max_token_len: int = 16) -> _pi0_config.Pi0Config:
+def tiny_pi0_config(
+    *, action_dim: int = 8, action_horizon: int = 10, max_token_len: int = 16, pi05: bool = False,
+    discrete_state_input: bool | None = None,
+) -> _pi0_config.Pi0Config:
     return _pi0_config.Pi0Config(
         paligemma_variant="dummy",
         action_expert_variant="dummy",
         action_dim=action_dim,
         action_horizon=action_horizon,
         max_token_len=max_token_len,
+        pi05=pi05,
+        discrete_state_input=discrete_state_input,
     )
 
 
@@ -67,6 +73,13 @@ def make_tiny_pi0(seed: int = 0, **config_kwargs) -> tuple[_pi0.Pi0, _pi0_config
     cfg = tiny_pi0_config(**config_kwargs)
     model = SiglipVariantPi0(cfg, rngs=nnx.Rngs(jax.random.key(seed)), variant=TINY_SIGLIP_VARIANT)
     return model, cfg
+
+
+def make_tiny_pi05(seed: int = 0, **config_kwargs) -> tuple[_pi0.Pi0, _pi0_config.Pi0Config]:
+    """A random-weight π0.5: ``Pi0Config(pi05=True)`` with the dummy Gemmas and SigLIP mu/32, shaped like
+    ``pi05_libero`` (action horizon 10, state not in the prompt: ``discrete_state_input=False``)."""
+    config_kwargs.setdefault("discrete_state_input", False)
+    return make_tiny_pi0(seed, pi05=True, **config_kwargs)
 
 
 # ----------------------------------------------------------------------------- π0-FAST
@@ -229,17 +242,19 @@ def make_tiny_libero_policy(
     kind: str = "pi0", *, seed: int = 0, default_prompt: str | None = None, sample_kwargs: dict | None = None
 ) -> _policy.Policy:
     """An openpi ``Policy`` over a tiny model with the LIBERO input/output transforms of
-    ``pi0_libero`` / ``pi0_fast_libero`` (no normalisation stats: random weights need none)."""
-    if kind == "pi0":
-        model, cfg = make_tiny_pi0(seed)
+    ``pi0_libero`` / ``pi05_libero`` / ``pi0_fast_libero`` (no normalisation stats: random weights need none)."""
+    if kind in ("pi0", "pi05"):
+        model, cfg = make_tiny_pi0(seed) if kind == "pi0" else make_tiny_pi05(seed)
         model_inputs = [
             _transforms.InjectDefaultPrompt(default_prompt),
             _transforms.ResizeImages(224, 224),
-            _transforms.TokenizePrompt(LocalPaligemmaTokenizer(cfg.max_token_len)),
+            # openpi's ModelTransformFactory: π0.5 tokenizes the state into the prompt iff discrete_state_input
+            _transforms.TokenizePrompt(LocalPaligemmaTokenizer(cfg.max_token_len),
+                                       discrete_state_input=bool(cfg.discrete_state_input)),
             _transforms.PadStatesAndActions(cfg.action_dim),
         ]
         model_outputs = []
-        model_type = _model.ModelType.PI0
+        model_type = cfg.model_type
     elif kind == "pi0_fast":
         model, cfg = make_tiny_pi0_fast(seed)
         tok = TinyFASTTokenizer(cfg.max_token_len)
@@ -253,7 +268,7 @@ def make_tiny_libero_policy(
         ]
         model_type = _model.ModelType.PI0_FAST
     else:
-        raise ValueError(f"unknown tiny model kind {kind!r}; expected 'pi0' or 'pi0_fast'")
+        raise ValueError(f"unknown tiny model kind {kind!r}; expected 'pi0', 'pi05' or 'pi0_fast'")
     policy = _policy.Policy(
         model,
         transforms=[_libero_policy.LiberoInputs(model_type=model_type), *model_inputs],
