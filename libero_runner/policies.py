@@ -108,7 +108,7 @@ def make_policy(spec: PolicySpec) -> Policy:
     if url.startswith("tiny:"):  # a random-weight openpi model of the real classes, in-process
         return _in_process_policy(spec, tiny=url[len("tiny:"):])
     raise ValueError(
-        f"unknown policy {url!r}: use ws://host:port, 'random', 'zero', 'tiny:pi0', 'tiny:pi0_fast', "
+        f"unknown policy {url!r}: use ws://host:port, 'random', 'zero', 'tiny:pi0', 'tiny:pi05', 'tiny:pi0_fast', "
         "or --policy.config/--policy.dir"
     )
 
@@ -118,8 +118,8 @@ def _in_process_policy(spec: PolicySpec, *, checkpoint: tuple[str, str] | None =
     from openpi_hooks import serve
 
     if tiny is not None:
-        if tiny not in ("pi0", "pi0_fast"):
-            raise ValueError(f"unknown tiny model {tiny!r}; expected tiny:pi0 or tiny:pi0_fast")
+        if tiny not in ("pi0", "pi05", "pi0_fast"):
+            raise ValueError(f"unknown tiny model {tiny!r}; expected tiny:pi0, tiny:pi05 or tiny:pi0_fast")
         which = serve.Tiny(model=tiny)
     else:
         which = serve.Checkpoint(config=checkpoint[0], dir=checkpoint[1])
