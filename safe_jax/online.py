@@ -68,9 +68,10 @@ class OnlineStateError(SafeJaxError, ValueError):
 class OnlineConfig:
     """How the band adapts (static: one compiled program per config)."""
 
-    rule: Rule = "aci"
-    gamma: float = 0.05
-    """step size: of α_k for ``aci``, of w (in units of h) for ``quantile``"""
+    rule: Rule = "quantile"
+    gamma: float = 0.5
+    """step size: of α_k for ``aci``, of w (in units of h) for ``quantile``. The defaults (quantile
+    tracking, γ = 0.5) were chosen on shifted synthetic streams: docs/online.md"""
     per_task: bool = False
     """one slot per task (a new task starts from the calibrated band) instead of one for the deployment"""
     slots: int = 1

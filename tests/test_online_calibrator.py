@@ -48,7 +48,7 @@ def test_static_is_the_calibrated_band(calib):
     scores, lengths = calib
     parts = online.parts_from_calibration(scores, lengths, 0.1)
     stream = _curves(np.random.default_rng(1), 200, shift=0.5)
-    r = _replay(online.OnlineConfig(gamma=0.0), parts, stream)
+    r = _replay(online.OnlineConfig(rule="aci", gamma=0.0), parts, stream)
     band = conformal.calibrate(scores, lengths, [0.1]).upper[0]
     expected = conformal.first_flag(stream, np.ones(stream.shape, bool), band)
     np.testing.assert_array_equal(np.asarray(r.first), np.asarray(expected))
@@ -63,7 +63,7 @@ def test_converges_to_target_on_an_exchangeable_stream(calib, rule, alpha):
     parts = online.parts_from_calibration(scores, lengths, alpha)
     stream = _curves(np.random.default_rng(2), 2000, shift=1.5)
     gamma = 0.05 if rule == "aci" else 0.5  # quantile: γ in units of h; its bound below shrinks with γ
-    static = np.mean(np.asarray(_replay(online.OnlineConfig(gamma=0.0), parts, stream).first) >= 0)
+    static = np.mean(np.asarray(_replay(online.OnlineConfig(rule="aci", gamma=0.0), parts, stream).first) >= 0)
     miss = np.mean(np.asarray(_replay(online.OnlineConfig(rule=rule, gamma=gamma), parts, stream).first) >= 0)
     assert static > alpha + 0.15
     if rule == "aci":
@@ -82,10 +82,10 @@ def test_adapts_after_a_planted_shift(calib):
     parts = online.parts_from_calibration(scores, lengths, alpha)
     rng = np.random.default_rng(3)
     stream = np.concatenate([_curves(rng, n), _curves(rng, n, shift=1.5)])
-    r = _replay(online.OnlineConfig(gamma=gamma), parts, stream)
+    r = _replay(online.OnlineConfig(rule="aci", gamma=gamma), parts, stream)
     err = np.asarray(r.first) >= 0
     w = np.asarray(r.w)
-    static = np.asarray(_replay(online.OnlineConfig(gamma=0.0), parts, stream).first) >= 0
+    static = np.asarray(_replay(online.OnlineConfig(rule="aci", gamma=0.0), parts, stream).first) >= 0
     assert static[n:].mean() > alpha + 0.3  # the shift breaks the calibrated band
     assert abs(err[n:].mean() - alpha) <= (1 + 2 * gamma) / (gamma * n)  # the online band recovers
     assert w[-n // 2:].mean() > w[n // 2:n].mean() + 0.5  # by widening the band
@@ -95,7 +95,7 @@ def test_failures_do_not_move_the_band(calib):
     scores, lengths = calib
     parts = online.parts_from_calibration(scores, lengths, 0.1)
     stream = _curves(np.random.default_rng(4), 50, shift=3.0)  # all flagged
-    r = _replay(online.OnlineConfig(gamma=0.05), parts, stream, labels=np.ones(50, np.int32))
+    r = _replay(online.OnlineConfig(rule="aci", gamma=0.05), parts, stream, labels=np.ones(50, np.int32))
     np.testing.assert_array_equal(np.asarray(r.w), np.full(50, np.asarray(online.initial_w(parts))))
     assert int(r.final.failures[0]) == 50 and int(r.final.successes[0]) == 0
 
@@ -112,7 +112,7 @@ def test_per_task_state_tracks_each_task(calib):
     tasks = np.tile([0, 1], n).astype(np.int32)
     bound = (1 + 2 * gamma) / (gamma * n)
     for per_task, ok in ((True, True), (False, False)):
-        cfg = online.OnlineConfig(gamma=gamma, per_task=per_task, slots=2)
+        cfg = online.OnlineConfig(rule="aci", gamma=gamma, per_task=per_task, slots=2)
         err = np.asarray(_replay(cfg, parts, stream, tasks=tasks).first) >= 0
         gaps = [abs(err[tasks == k].mean() - alpha) for k in (0, 1)]
         assert (max(gaps) <= bound) == ok, (per_task, gaps)
@@ -131,7 +131,7 @@ def test_band_only_parts_scale_the_band():
 def test_aci_level_out_of_range_never_or_always_flags(calib):
     scores, lengths = calib
     parts = online.parts_from_calibration(scores, lengths, 0.1)
-    cfg = online.OnlineConfig()
+    cfg = online.OnlineConfig(rule="aci")
     state = online.init_state(cfg, parts)
     never = online.OnlineState(**{**state.__dict__, "level": state.level - 0.2})  # α_k < 0
     always = online.OnlineState(**{**state.__dict__, "level": state.level + 0.95})  # α_k > 1

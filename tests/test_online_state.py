@@ -53,8 +53,8 @@ def test_bad_files_are_one_clear_error(tmp_path):
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(online.OnlineStateError, match="not a readable"):
         online.load_state(tmp_path / "other.npz")
-    cfg, parts = online.OnlineConfig(slots=2), _parts()
-    state = online.init_state(online.OnlineConfig(slots=3), parts)  # 3 slots under a 2-slot config
+    cfg, parts = online.OnlineConfig(rule="aci", slots=2), _parts()
+    state = online.init_state(online.OnlineConfig(rule="aci", slots=3), parts)  # 3 slots under a 2-slot config
     online.save_state(tmp_path / "bad.npz", cfg, parts, state)
     with pytest.raises(online.OnlineStateError, match="shapes"):
         online.load_state(tmp_path / "bad.npz")
@@ -67,7 +67,7 @@ _SAVER = textwrap.dedent("""
     rng = np.random.default_rng(0)
     scores = np.cumsum(rng.uniform(size=(30, 12)), 1).astype(np.float32)
     parts = online.parts_from_calibration(scores, np.full(30, 12), 0.1)
-    cfg = online.OnlineConfig(gamma=0.05)
+    cfg = online.OnlineConfig(rule="aci", gamma=0.05)
     state = online.init_state(cfg, parts)
     k = 0
     while True:
@@ -103,7 +103,7 @@ def test_kill_9_while_saving_loses_at_most_the_last_update(tmp_path):
     saved = int(state.episodes)
     assert saved in (reported, reported + 1)  # the one being saved when killed may or may not have landed
     # the loaded state is the one after exactly `saved` updates
-    cfg, parts = online.OnlineConfig(gamma=0.05), online.load_state(path)[1]
+    cfg, parts = online.OnlineConfig(rule="aci", gamma=0.05), online.load_state(path)[1]
     expect = online.init_state(cfg, parts)
     for k in range(saved):
         expect = online.observe(cfg, parts, expect, 0, True, k % 10 == 0)

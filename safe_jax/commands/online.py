@@ -19,7 +19,7 @@ import tyro
 from safe_jax import checks
 from safe_jax.errors import ConfigError
 
-DEFAULT_METHOD = "aci"  # chosen on the synthetic streams, see docs/online.md
+DEFAULT_METHOD = "quantile"  # chosen on the shifted synthetic streams (benchmarks/online_evidence.sh, docs/online.md)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,9 +38,9 @@ class Online:
     shuffles: int = 4
     """seeded shuffled stream orders, besides the collection order"""
     order_seed: int = 0
-    gamma_aci: float = 0.05
+    gamma_aci: float = 0.2
     """ACI step size of α_k"""
-    gamma_quantile: float = 0.1
+    gamma_quantile: float = 0.5
     """quantile-tracking step size of w (units of the band's width h)"""
     plot: Path | None = None
     """where to write the running-FPR plot (default: OUT/running_fpr.png)"""
