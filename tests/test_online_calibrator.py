@@ -68,9 +68,9 @@ def test_converges_to_target_on_an_exchangeable_stream(calib, rule, alpha):
     assert static > alpha + 0.15
     if rule == "aci":
         bound = (1 + 2 * gamma) / (gamma * stream.shape[0])
-    else:  # w_k stays within [−B − γ, B + γ], B = max |R| of the stream's episodes: |Σ(err − α)| ≤ (2B + γ)/γ
+    else:  # w_k stays within [−B − γ, B + γ], B = max(|w₀|, |R| of the stream's episodes): |Σ(err − α)| ≤ (2B + γ)/γ
         mean, width = np.asarray(parts.mean), np.asarray(parts.width)
-        big_b = float(np.max(np.abs(np.max((stream - mean) / width, axis=1))))
+        big_b = max(float(np.max(np.abs(np.max((stream - mean) / width, axis=1)))), abs(float(online.initial_w(parts))))
         bound = (2 * big_b + gamma) / (gamma * stream.shape[0])
         assert bound < 0.05
     assert abs(miss - alpha) <= bound
