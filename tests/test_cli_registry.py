@@ -67,7 +67,8 @@ def test_core_only_help_lists_the_core_commands_and_serve_names_its_extra():
     """, blocked=True)
     assert r.returncode == 0, r.stderr
     help_part, serve_part = r.stdout.split("EXIT 0\n", 1)
-    assert _listed(help_part) == CORE_NAMES
+    listed = _listed(help_part)
+    assert listed[: len(CORE_NAMES)] == CORE_NAMES and not set(listed) & set(ABOVE_CORE)
     assert serve_part.startswith("EXIT 1\n")
     # one line: the command, that it needs the openpi extra, how to get it, what is missing
     assert r.stderr.count("\n") == 1, r.stderr
@@ -111,8 +112,9 @@ def test_full_install_lists_every_command():
     argv = [str(exe), "--help"] if exe.exists() else [sys.executable, "-m", "safe_jax.cli", "--help"]
     r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert set(_listed(r.stdout)) == {*CORE_NAMES, *ABOVE_CORE}
-    assert "not installed here" not in r.stdout
+    assert {*CORE_NAMES, *ABOVE_CORE} <= set(_listed(r.stdout))
+    absent = r.stdout.split("not installed here: ", 1)[-1].split(" (")[0].split(", ")  # other extras, e.g. rerun
+    assert not set(absent) & {*CORE_NAMES, *ABOVE_CORE}
 
 
 def test_unknown_and_missing_command_are_one_line(capsys):
