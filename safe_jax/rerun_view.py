@@ -193,17 +193,21 @@ def log_episode(rec: Any, tr: EpisodeTrace, frames: np.ndarray | None = None, *,
     rec.reset_time()
 
 
-def blueprint(key: str):
-    """A default layout for episode ``key``: camera and info beside the score plot and the flag log."""
+def blueprint(key: str, *, camera: bool = True):
+    """A default layout for episode ``key``: camera (if it has frames) and info beside the score plot
+    and the flag log, on the ``call`` timeline."""
     import rerun.blueprint as rrb
 
+    left = [rrb.TextDocumentView(origin=entity(key, "info"), name="episode")]
+    if camera:
+        left.insert(0, rrb.Spatial2DView(origin=entity(key, "camera"), name="camera"))
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial2DView(origin=entity(key, "camera"), name="camera"),
-                         rrb.TextDocumentView(origin=entity(key, "info"), name="episode")),
+            rrb.Vertical(*left),
             rrb.Vertical(rrb.TimeSeriesView(origin=entity(key, "safe"), name="failure score vs CP band"),
                          rrb.TextLogView(origin=entity(key), name="events"), row_shares=[3, 1]),
             column_shares=[2, 3]),
+        rrb.TimePanel(timeline=TIMELINE),
         collapse_panels=True,
     )
 
@@ -226,7 +230,8 @@ def write_view(store: str | os.PathLike, save: str | os.PathLike, *, detector: s
     try:
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"view:{Path(store).resolve()}")
         rr.set_log_time_enabled(False, recording=rec)  # a view of stored data: its content, not when it was made
-        rec.save(tmp, default_blueprint=blueprint(trs[0].key) if trs else None)
+        layout = blueprint(trs[0].key, camera=frames[trs[0].key] is not None) if trs else None
+        rec.save(tmp, default_blueprint=layout)
         rec.send_recording_name(f"safe-jax view {Path(store).name}")
         rec.log("/", rr.TextDocument(json.dumps({"store": str(store), "episodes": len(trs),
                                                  "source": trs[0].source if trs else None})), static=True)
