@@ -155,3 +155,20 @@ def test_safe_jax_view_command(tmp_path, capsys):
         rerun_view.entity("task000_ep0001", "safe", "score")]
     assert cli.entry(["view", str(store), "--save", str(tmp_path / "x.rrd"), "--alpha", "0.1"]) == 1
     assert "--alpha needs --detector" in capsys.readouterr().err
+
+
+def test_only_the_rerun_modules_import_rerun_and_only_when_they_log():
+    import re
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[1]
+    allowed = {"safe_jax/rerun_view.py", "openpi_hooks/rerun_log.py"}
+    importers = sorted(str(p.relative_to(repo)) for d in ("safe_jax", "openpi_hooks", "libero_runner")
+                       for p in (repo / d).rglob("*.py")
+                       if re.search(r"^\s*(import rerun|from rerun)", p.read_text(), re.M))
+    assert set(importers) <= allowed, importers
+    code = ("import sys; import safe_jax.rerun_view, safe_jax.commands.view, safe_jax.cli; "
+            "safe_jax.cli.registered(); print('rerun' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr
