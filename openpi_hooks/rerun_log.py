@@ -131,6 +131,13 @@ class RerunLogger:
             return False
         return True
 
+    def log_observation(self, connection_id: str | int, episode: str | int | None, obs: Mapping[str, Any],
+                        reply: Mapping[str, Any], latency_s: float) -> bool:
+        """:meth:`log_call` with the images and prompt taken from the client's observation (the server's hook)."""
+        prompt = obs.get("prompt")
+        return self.log_call(connection_id, episode, images_of(obs), None if prompt is None else str(prompt), reply,
+                             latency_s)
+
     def close(self, timeout_s: float = 30.0) -> None:
         """Log what is queued, flush the sinks and stop the thread (idempotent)."""
         if self._closed:

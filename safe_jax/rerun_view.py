@@ -72,8 +72,8 @@ def entity(key: str, *parts: str) -> str:
 
 def _select(store: Path, episodes: Sequence[str] | None) -> list[dict]:
     recs = read_manifest(store)
-    if not episodes:
-        return recs
+    if not episodes:  # as the detectors see a store: an episode that ended in an error is no outcome
+        return [r for r in recs if not r.get("error")]
     by_key = {r["key"]: r for r in recs}
     if unknown := [k for k in episodes if k not in by_key]:
         raise StoreError(f"store {store} has no episode {unknown[0]!r} ({len(by_key)} episodes, e.g. "
