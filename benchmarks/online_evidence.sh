@@ -60,3 +60,28 @@ safe-jax online --detector "${SYN_DET[@]}" --store "${SYN_SHIFT[@]}" --gamma-aci
   --out "$R/synthetic_shift" --plot docs/img/online_running_fpr_synthetic_shift.png --overwrite
 safe-jax online --detector "${SYN_DET[@]}" --store "$R/synthetic_store" --gamma-aci "$GA" --gamma-quantile "$GQ" \
   --out "$R/synthetic" --overwrite
+# 4. from the checkpoint's band alone (what a server without calibration rollouts has): quantile tracking with gamma
+#    in units of the whole band, chosen by the same rule on the shifted synthetic streams, then the organism
+for g in 0.05 0.1 0.2 0.5; do
+  [ -f "$R/band_select_g$g/summary.json" ] || safe-jax online --band-only --detector "${SYN_DET[@]}" \
+    --store "${SYN_SHIFT[@]}" --gamma-quantile $g --out "$R/band_select_g$g" --overwrite > /dev/null
+done
+read -r GB < <(python - "$R" <<'PY'
+import json, sys
+from pathlib import Path
+import numpy as np
+cands = []
+for p in sorted(Path(sys.argv[1]).glob("band_select_g*")):
+    s = json.loads((p / "summary.json").read_text())
+    for m in ("quantile", "quantile-task"):
+        cands.append((m, p.name.removeprefix("band_select_g"), s["coverage_gap"][m], float(np.nanmean(s["methods"][m]["tpr"]))))
+print("band-only selection (x100): variant gamma |FPR-alpha| TPR", file=sys.stderr)
+for c in sorted(cands):
+    print(f"  {c[0]:14s} {c[1]:>5s} {100 * c[2]:6.2f} {100 * c[3]:6.1f}", file=sys.stderr)
+best = max((c for c in cands if c[2] <= 0.025), key=lambda c: c[3])
+print(f"  chosen: {best[:2]}", file=sys.stderr)
+print(best[1])
+PY
+)
+safe-jax online --band-only --detector "$R"/organism_mlp_s{0,1,2} --store $ORGANISM --gamma-quantile "$GB" \
+  --out "$R/organism_band" --overwrite

@@ -85,11 +85,13 @@ def replay_scores(
     calib_scores: np.ndarray, calib_lengths: np.ndarray, scores: np.ndarray, mask: np.ndarray, lengths: np.ndarray,
     labels: np.ndarray, tasks: np.ndarray, alphas: Sequence[float], orders: Orders,
     methods: Mapping[str, online.OnlineConfig], *, length: int, cp_seed: int = 0,
-    reference_bands: np.ndarray | None = None,
+    reference_bands: np.ndarray | None = None, band_only: bool = False,
 ) -> dict[str, StreamResult]:
     """Every method on every (α, order) stream of the given episodes, from bands calibrated on
     ``calib_scores`` (successes). ``reference_bands`` [α, T] (a checkpoint's): checked to equal the
-    recomputed bands, so the replay starts from exactly the band the detector ships with."""
+    recomputed bands, so the replay starts from exactly the band the detector ships with. ``band_only``:
+    start from ``reference_bands`` alone (μ = 0, h = band; what a server with only a checkpoint has),
+    so only the quantile rule runs and its γ is in units of the whole band."""
     parts = [online.parts_from_calibration(calib_scores, calib_lengths, a, seed=cp_seed, length=length)
              for a in alphas]
     if reference_bands is not None:
@@ -100,6 +102,12 @@ def replay_scores(
                 raise online.OnlineStateError(
                     f"the checkpoint's band at α={a:g} is not the one its eval-seen successes give "
                     "(recalibrated on other data, e.g. with --all-successes?)")
+    if band_only:
+        if reference_bands is None:
+            raise online.OnlineStateError("band_only replay needs the reference bands")
+        parts = [online.parts_from_band(b, a) for a, b in zip(alphas, reference_bands, strict=True)]
+        methods = {m: c for m, c in methods.items() if m == STATIC or c.rule == "quantile"}
+        methods[STATIC] = online.OnlineConfig(rule="quantile", gamma=0.0)
     stacked = online.stack_parts(parts)
     _, uniq = np.unique(np.asarray(tasks), return_inverse=True)  # task ids -> slots 0..k-1
     labels_o, lengths_o = np.asarray(labels)[orders], np.asarray(lengths)[orders]

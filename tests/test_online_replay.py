@@ -34,9 +34,12 @@ def _run(det, store, out, **kw):
     return online_cmd.run(online_cmd.Online(detector=(det,), store=(store,), out=out, alphas=ALPHAS, shuffles=2, **kw))
 
 
-def test_static_replay_is_the_evaluation_of_the_unseen_tasks(trained, tmp_path):
+@pytest.mark.parametrize("band_only", [False, True])
+def test_static_replay_is_the_evaluation_of_the_unseen_tasks(trained, tmp_path, band_only):
     root, store, det_path = trained
-    summary = _run(det_path, store, tmp_path / "out")
+    summary = _run(det_path, store, tmp_path / "out", band_only=band_only)
+    assert set(summary["methods"]) == ({"static", "quantile", "quantile-task"} if band_only else
+                                       {"static", "aci", "aci-task", "quantile", "quantile-task"})
     det = checkpoint.load_detector(det_path)
     batch = load_rollouts(store, det.feature_name)
     rows = splits.task_split(batch.task_ids, 0).eval_unseen

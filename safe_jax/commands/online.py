@@ -42,6 +42,9 @@ class Online:
     """ACI step size of α_k"""
     gamma_quantile: float = 0.5
     """quantile-tracking step size of w (units of the band's width h)"""
+    band_only: bool = False
+    """start from the checkpoint's band alone (μ = 0, h = band), as a server without calibration rollouts
+    would: only quantile tracking runs, and --gamma-quantile is then in units of the whole band"""
     plot: Path | None = None
     """where to write the running-FPR plot (default: OUT/running_fpr.png)"""
     overwrite: bool = False
@@ -114,7 +117,7 @@ def run(a: Online) -> dict:
         methods = online_replay.method_configs(a.gamma_aci, a.gamma_quantile, len(np.unique(sub.task_ids)))
         res = online_replay.replay_scores(s_cal, batch.lengths[calib], s, sub.mask, sub.lengths, sub.labels,
                                           sub.task_ids, a.alphas, orders, methods, length=T,
-                                          reference_bands=det.bands[idx])
+                                          reference_bands=det.bands[idx], band_only=a.band_only)
         per_split.append(res)
         splits_json.append({"detector": str(path), "store": str(store_path), "split": split.to_json(),
                             "n_calibration": int(calib.size), "n_stream": int(stream.size),
@@ -129,7 +132,8 @@ def run(a: Online) -> dict:
     combined = online_replay.combine(per_split)
     store_names = ", ".join(map(str, batches))
     note = (f"{len(dets)} split(s) × {a.shuffles + 1} orders (collection order + {a.shuffles} shuffles); "
-            f"γ_aci={a.gamma_aci:g}, γ_quantile={a.gamma_quantile:g}; store {store_names}")
+            f"γ_aci={a.gamma_aci:g}, γ_quantile={a.gamma_quantile:g}{' (band-only)' if a.band_only else ''}; "
+            f"store {store_names}")
     a.out.mkdir(parents=True, exist_ok=True)
     buf = io.StringIO()
     w = csv.writer(buf)
