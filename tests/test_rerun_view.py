@@ -125,6 +125,12 @@ def test_view_of_stored_monitor_arrays_with_video_frames(tmp_path):
         assert ("failure mode**: grasp_slip" in info) == (cross is not None)
     meta = json.loads(cols["/:static"]["TextDocument:text"][0][0])
     assert meta["source"] == "stored monitor/*" and meta["episodes"] == 2
+    # the default: JPEG frames, one per call, that decode to the frame's shape
+    rerun_view.write_view(store, tmp_path / "jpeg.rrd")
+    cam = rerun_view.read_columns(tmp_path / "jpeg.rrd")[rerun_view.entity("task000_ep0001", "camera")]
+    assert cam["call"] == list(range(7)) and cam["EncodedImage:media_type"] == [["image/jpeg"]] * 7
+    first = imageio.imread(bytes(cam["EncodedImage:blob"][0][0]))
+    assert first.shape == (32, 64, 3)
 
 
 def test_view_refuses_what_it_cannot_show_and_keeps_an_existing_file(tmp_path):
