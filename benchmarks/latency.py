@@ -43,6 +43,7 @@ import contextlib
 import dataclasses
 import functools
 import gc
+import json
 from pathlib import Path
 import re
 import resource
@@ -211,7 +212,8 @@ def _prefix_len(kind: Kind, prefill_fn, state, obs, cap: int) -> int:
     return int(k_cache.shape[2]) - (0 if kind == "pi0" else cap)
 
 
-def bench_model(kind: Kind, args: Args) -> dict:
+def bench_model(kind: Kind, args: Args, progress=None) -> dict:
+    """One model's figures. ``progress(partial)`` is called after each first call with what is known so far."""
     from openpi.policies import policy as _policy
 
     from openpi_hooks import features as hook_features
@@ -293,12 +295,14 @@ def bench_model(kind: Kind, args: Args) -> dict:
         fns: dict[str, callable] = {"plain": lambda: jax.block_until_ready(exes["plain"](state, rng, obs))}
         if "prefix" in exes:
             fns["prefix"] = lambda: jax.block_until_ready(exes["prefix"](state, obs))
-        feat_step = _jitted_core(feat_policy)
+        # compiled before the first calls too, so that every first call is one clean run (at full size on a
+        # CPU a call takes minutes, and a run cut short keeps its first calls: see `progress`)
+        feat_step = _compile(_jitted_core(feat_policy), state, rng, obs, None, None)
         fns["features"] = lambda: jax.block_until_ready(feat_step(state, rng, obs, None, None))
         mon_steps = {d: jax.jit(m.step) for d, m in monitors.items()}
         for d, m in monitors.items():
-            fused = _jitted_core(policy_for(m))
             s0 = m.init_state()
+            fused = _compile(_jitted_core(policy_for(m)), state, rng, obs, m.params, s0)
             fns[f"fused_{d}"] = (lambda f=fused, m=m, s0=s0: jax.block_until_ready(f(state, rng, obs, m.params, s0)))
 
             def separate(m=m, s0=s0, ms=mon_steps[d]):
@@ -328,6 +332,11 @@ def bench_model(kind: Kind, args: Args) -> dict:
             f()
             first_call_s[name] = time.perf_counter() - t
             print(f"[{kind}/{args.size}] first call {name}: {first_call_s[name]:.2f} s", flush=True)
+            if progress is not None:
+                progress({"partial": True, "config": type(cfg).__name__, "compute_dtype": str(cfg.dtype),
+                          "params": counts, "create_s": create_s, "sample_kwargs": sample_kwargs,
+                          "compile_plain_s": compile_plain_s, "first_call_s": dict(first_call_s),
+                          "prefix_len": prefix_len, "prefix_check": prefix_check})
         sanity = _sanity(kind, exes["plain"](state, rng, obs), feat_step(state, rng, obs, None, None)[0])
         if k_max and kind == "pi0_fast" and f"samples_k{k_max}_vmap" in exes:
             new, old = exes[f"samples_k{k_max}"](state, rng, obs), exes[f"samples_k{k_max}_vmap"](state, rng, obs)
@@ -485,7 +494,12 @@ def main(args: Args) -> dict:
             "setting": dataclasses.asdict(args) | {"out": str(args.out)}, "models": {}}
     name = args.name or ("latency" if args.size == "tiny" else f"latency_{args.size}")
     for kind in args.models:
-        figs["models"][kind] = bench_model(kind, args)
+        def progress(partial, kind=kind):  # a run cut short (timeout) still leaves its first calls on disk
+            common.write(args.out, f"{name}_partial", {**figs, "models": {**figs["models"], kind: partial}},
+                         "Partial: first calls only (each one clean run of a compiled program), in s:\n\n"
+                         + json.dumps(partial["first_call_s"], indent=1))
+
+        figs["models"][kind] = bench_model(kind, args, progress)
         gc.collect()  # one model at a time: the full-size ones are 6 GB each
         md = _markdown(figs)
         common.write(args.out, name, figs, md)  # after each model, so a later timeout keeps what was measured
