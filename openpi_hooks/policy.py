@@ -6,8 +6,18 @@ aggregation, the detector's streaming step and the comparison with the CP band.
 
 openpi's input and output transforms are kept (``LiberoOutputs`` keeps only ``actions``, so the
 ``safe/*`` keys are added after them). Monitor state lives in a :class:`Session` — one per client
-connection (the server makes them), keyed inside it by ``safe/episode_id``: a new id, or
-``safe/reset``, starts a fresh detector carry. The keys and their meaning: :mod:`safe_jax.wire`.
+connection (the server makes them). A new episode (a fresh detector carry, ``safe/step`` from 0)
+starts on
+
+- an explicit boundary: a new ``safe/episode_id`` or ``safe/reset`` (a client that sends ids is in
+  charge: the automatic rules below are off for its calls);
+- a prompt change (openpi's LIBERO example runs task after task on one connection);
+- an idle gap: more than ``episode_idle_s`` between the previous reply and this request (the env
+  reset between two episodes of the same task; see :data:`DEFAULT_EPISODE_IDLE_S`).
+
+Each new episode is logged with its reason; the reply's ``safe/episode`` counts the episodes of
+the connection (0 for the first) and ``safe/episode_start`` says why this call started one ('' when
+it continues one). The keys and their meaning: :mod:`safe_jax.wire`.
 
 Fail-safe: if the detector cannot run — a non-finite feature at this call, or a detector whose
 feature / dimension this model cannot produce — the reply still has the actions, ``safe/error``
@@ -17,9 +27,12 @@ the detector's carry.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 import dataclasses
 import inspect
 import logging
+from pathlib import Path
+import threading
 import time
 from typing import Any, Literal
 
@@ -40,6 +53,14 @@ logger = logging.getLogger(__name__)
 
 OnError = Literal["flag", "ignore"]
 
+# Why 3 s: openpi's LIBERO example queries the policy every 5 env steps; with two 256² cameras a step
+# takes 205–240 ms here (platform notes), so calls of one episode are <= ~1.2 s apart (reply to next
+# request; the server's own inference time is not counted). Between two episodes it rebuilds the sim
+# (reset + set_init_state, 3–4 s) and then steps 10 "wait" actions without asking the policy (~2 s),
+# so >= ~5 s pass. 3 s splits the second and never the first, with a 2.5x margin for a loaded client.
+# A faster simulator narrows that gap: such a client should send episode ids (see the README).
+DEFAULT_EPISODE_IDLE_S = 3.0
+
 
 class ObservationError(SafeJaxError, ValueError):
     """The client's observation is malformed (missing key, wrong shape / dtype); the message says which."""
@@ -47,11 +68,19 @@ class ObservationError(SafeJaxError, ValueError):
 
 @dataclasses.dataclass
 class Session:
-    """Monitor state of one client: the current episode id and the detector carry."""
+    """Monitor state of one client: the current episode (id, prompt, index) and the detector carry."""
 
     episode_id: str | None = None
     state: Any = None
     calls: int = 0
+    name: str = "in-process"
+    """who the session serves (the server sets the client's address): for the episode log lines"""
+    episode: int = -1
+    """index of the current episode on this connection (-1: none yet)"""
+    prompt: str | None = None
+    last_reply_t: float | None = None
+    started_by: str = ""
+    """why the current call started an episode ('' when it continues one)"""
 
 
 class MonitoredPolicy(_policy.BasePolicy):
@@ -65,7 +94,11 @@ class MonitoredPolicy(_policy.BasePolicy):
         num_samples: int = 0,
         sample_temperature: float = 1.0,
         entropy_vocab: Literal["full", "action"] | tuple[int, int] = "full",
+        episode_idle_s: float | None = DEFAULT_EPISODE_IDLE_S,
+        clock: Callable[[], float] = time.monotonic,
     ):
+        """``episode_idle_s``: an idle gap longer than this starts a new episode (None: never);
+        ``clock``: the time source of that rule (tests pass a fake one)."""
         guards.require_attrs(
             policy, ["_model", "_input_transform", "_output_transform", "_sample_kwargs", "_rng", "metadata"],
             "openpi Policy",
@@ -76,6 +109,13 @@ class MonitoredPolicy(_policy.BasePolicy):
             raise ValueError(f"on_monitor_error must be 'flag' or 'ignore', got {on_monitor_error!r}")
         if num_samples < 0:
             raise ValueError(f"num_samples must be >= 0, got {num_samples}")
+        if episode_idle_s is not None and not episode_idle_s > 0:
+            raise ValueError(f"episode_idle_s must be > 0 (or None: no idle rule), got {episode_idle_s}")
+        self.episode_idle_s = episode_idle_s
+        self._clock = clock
+        # one call at a time: infer advances the policy RNG and the compile bookkeeping (the server
+        # runs inference on worker threads)
+        self._lock = threading.Lock()
         self._policy = policy
         model = policy._model
         self.kind = hook_features.model_kind(model)
@@ -145,7 +185,7 @@ class MonitoredPolicy(_policy.BasePolicy):
     def metadata(self) -> dict[str, Any]:
         return {
             **self._policy.metadata,
-            wire.META_DETECTOR: self.monitor.metadata() if self.monitor is not None else None,
+            wire.META_DETECTOR: _public(self.monitor.metadata()) if self.monitor is not None else None,
             wire.META_DETECTOR_ERROR: self.monitor_error,
             wire.META_FEATURES: list(self.feature_set.names),
             wire.META_FEATURE_DIMS: self.feature_set.dims(),
@@ -196,12 +236,18 @@ class MonitoredPolicy(_policy.BasePolicy):
         """openpi's outputs for ``obs`` plus the ``safe/*`` reply keys; ``noise`` (π0 only): the flow's
         starting noise [H, a] (or [1, H, a]) instead of a draw from the policy's RNG."""
         session = self._default_session if session is None else session
+        with self._lock:
+            return self._infer(obs, session, noise)
+
+    def _infer(self, obs, session: Session, noise) -> dict:
         if not isinstance(obs, dict):
             raise ObservationError(f"observation must be a dict, got {type(obs).__name__}")
         request = {k: obs[k] for k in wire.REQUEST_KEYS if k in obs}
+        _check_request(request)
         obs = {k: v for k, v in obs.items() if not wire.is_safe_key(k)}
+        prompt = _prompt_of(obs)
         inputs = self._transform_inputs(obs)
-        self._check_signature(inputs)
+        signature = self._check_signature(inputs)
         self._rng, sample_rng = jax.random.split(self._rng)
         if noise is not None:
             if self.kind not in hook_features.FLOW_KINDS:
@@ -211,9 +257,10 @@ class MonitoredPolicy(_policy.BasePolicy):
         observation = _model.Observation.from_dict(inputs)
 
         mon_params = self.monitor.params if self._monitor_active else None
-        if self._monitor_active:
-            self._maybe_reset(session, request)
-        mon_state = session.state if self._monitor_active else None
+        # decided on a copy: a call that fails below leaves the session as it was
+        trial = dataclasses.replace(session)
+        self._next_episode(trial, request, prompt)
+        mon_state = trial.state if self._monitor_active else None
 
         start = time.monotonic()
         compile_key = noise is None
@@ -225,14 +272,23 @@ class MonitoredPolicy(_policy.BasePolicy):
         self._compiled.add(compile_key)
         out = jax.device_get(out)
         model_ms = (time.monotonic() - start) * 1000
+        if self._signature is None:  # fixed only by a call that ran: a poisoned first request fixes nothing
+            self._signature = signature
+        if trial.started_by:
+            logger.info("%s: episode %d starts (%s)", session.name, trial.episode, trial.started_by)
         if self._monitor_active:
-            session.state = new_state
-        session.calls += 1
+            trial.state = new_state
+        trial.calls += 1
+        trial.last_reply_t = self._clock()
+        for f in dataclasses.fields(Session):
+            setattr(session, f.name, getattr(trial, f.name))
 
         outputs = {"state": np.asarray(inputs["state"][0]), "actions": np.asarray(out["actions"][0])}
         outputs = self._policy._output_transform(outputs)
         outputs["policy_timing"] = {"infer_ms": model_ms}
         outputs.update(self._safe_keys(out, inputs, request))
+        outputs[wire.EPISODE] = np.int32(session.episode)
+        outputs[wire.EPISODE_START] = session.started_by
         return outputs
 
     def reset(self) -> None:
@@ -255,17 +311,23 @@ class MonitoredPolicy(_policy.BasePolicy):
         except (TypeError, ValueError) as e:
             raise ObservationError(f"malformed observation: a value is not an array: {e}") from None
 
-    def _check_signature(self, inputs: dict) -> None:
-        """The first observation fixes the shapes the step is compiled for; a later one that differs
-        is refused (naming the key) instead of silently recompiling or failing deep inside the model."""
+    def _check_signature(self, inputs: dict) -> dict:
+        """The first observation that runs fixes the shapes the step is compiled for; a later one that
+        differs is refused (naming the key) instead of silently recompiling or failing deep inside the
+        model. Returns this call's signature (:meth:`infer` keeps it once the call succeeded)."""
         flat = {"/".join(str(getattr(k, "key", k)) for k in path): (tuple(x.shape), str(x.dtype))
                 for path, x in jax.tree_util.tree_flatten_with_path(inputs)[0]}
         if self._signature is None:
-            state = flat.get("state")
-            if state is not None and not np.issubdtype(np.dtype(state[1]), np.floating):
-                raise ObservationError(f"malformed observation: state must be a float array, got dtype {state[1]}")
-            self._signature = flat
-            return
+            for k, (_, dtype) in flat.items():
+                dt = np.dtype(dtype)
+                if k == "state" and not np.issubdtype(dt, np.floating):
+                    raise ObservationError(f"malformed observation: state must be a float array, got dtype {dtype}")
+                if k.startswith("image/") and not (dt == np.uint8 or np.issubdtype(dt, np.floating)):
+                    # openpi maps uint8 to [-1, 1] and passes floats through; anything else is garbage in
+                    raise ObservationError(
+                        f"malformed observation: {k!r} must be uint8 (0..255) or float in [-1, 1], got dtype {dtype}"
+                    )
+            return flat
         if flat.keys() != self._signature.keys():
             raise ObservationError(
                 f"malformed observation: after the input transforms it has keys {sorted(flat)}, "
@@ -278,16 +340,33 @@ class MonitoredPolicy(_policy.BasePolicy):
                     f"malformed observation: {k!r} has shape {shape} dtype {dtype}, "
                     f"expected shape {want[0]} dtype {want[1]}"
                 )
+        return flat
 
-    def _maybe_reset(self, session: Session, request: dict) -> None:
+    def _next_episode(self, session: Session, request: dict, prompt: str | None) -> None:
+        """Decide whether this call starts an episode (see the module docstring) and set up its carry."""
         episode_id = request.get(wire.EPISODE_ID)
         episode_id = None if episode_id is None else str(episode_id)
         reset = bool(np.asarray(request.get(wire.RESET, False)))
-        if session.state is None or reset or (episode_id is not None and episode_id != session.episode_id):
-            session.state = self.monitor.init_state()
+        why = ""
+        if session.episode < 0:
+            why = "first call"
+        elif reset:
+            why = wire.RESET
+        elif episode_id is not None:
+            if episode_id != session.episode_id:
+                why = f"new {wire.EPISODE_ID}"
+        elif prompt != session.prompt:
+            why = "prompt changed"
+        elif (self.episode_idle_s is not None and session.last_reply_t is not None
+              and self._clock() - session.last_reply_t > self.episode_idle_s):
+            why = f"idle {self._clock() - session.last_reply_t:.1f} s > {self.episode_idle_s:g} s"
+        session.started_by = why
+        if why:
+            session.episode += 1
             session.calls = 0
-        if episode_id is not None:
-            session.episode_id = episode_id
+            session.state = self.monitor.init_state() if self._monitor_active else None
+        session.episode_id = episode_id
+        session.prompt = prompt
 
     def _safe_keys(self, out: dict, inputs: dict, request: dict) -> dict:
         keys: dict[str, Any] = {}
@@ -327,6 +406,37 @@ class MonitoredPolicy(_policy.BasePolicy):
                            for a in out["samples"]]
                 keys[wire.SAMPLES_ACTIONS] = np.stack(samples).astype(np.float32)
         return keys
+
+
+def _public(detector_meta: dict) -> dict:
+    """The detector's metadata for clients: its checkpoint by name, not by its path on the server."""
+    meta = dict(detector_meta)
+    if meta.get("checkpoint"):
+        meta["checkpoint"] = Path(str(meta["checkpoint"]).rstrip("/")).name
+    return meta
+
+
+def _check_request(request: dict) -> None:
+    """The safe/* request keys are scalars; anything else is one clear line (not a traceback)."""
+    for key in (wire.RESET, wire.RETURN_FEATURES):
+        if key in request:
+            v = request[key]
+            if not (isinstance(v, bool | int | np.bool_ | np.integer) or (isinstance(v, np.ndarray) and v.ndim == 0
+                                                                          and v.dtype.kind in "bi")):
+                raise ObservationError(f"malformed observation: {key} must be a scalar bool, got {type(v).__name__}")
+    if wire.EPISODE_ID in request:
+        v = request[wire.EPISODE_ID]
+        if not isinstance(v, str | int | np.integer) or (isinstance(v, str) and len(v) > 256):
+            raise ObservationError(f"malformed observation: {wire.EPISODE_ID} must be a str (<= 256 chars) or an int")
+
+
+def _prompt_of(obs: dict) -> str | None:
+    p = obs.get("prompt")
+    if p is None:
+        return None
+    if isinstance(p, np.ndarray) and p.ndim == 0:
+        p = p.item()
+    return p if isinstance(p, str) else repr(p)
 
 
 def _with_signature_defaults(model, kind, sample_kwargs: dict) -> dict:

@@ -72,6 +72,10 @@ FLAG = _declare("safe/flag", "reply", "bool", "score above the threshold: failur
                 "cannot run, what --on-monitor-error says", store="monitor/flag")
 STEP = _declare("safe/step", "reply", "int32 []", "the detector's timestep within the episode (-1: detector "
                 "disabled)", store="monitor/step")
+EPISODE = _declare("safe/episode", "reply", "int32 []", "index of the monitor episode this call belongs to on this "
+                   "connection (0 first); it grows at an explicit boundary, a prompt change or an idle gap")
+EPISODE_START = _declare("safe/episode_start", "reply", "str", "why this call started an episode ('first call', "
+                         "'safe/reset', 'new safe/episode_id', 'prompt changed', 'idle …'); '' when it continues one")
 ERROR = _declare("safe/error", "reply", "str", "why the detector could not run at this call ('' when it ran)")
 FEATURE_PREFIX = _declare("safe/feature/", "reply", "float32 [d]", "with return_features: the aggregated feature "
                    "<name> (one key per configured feature)", store="feature/")
