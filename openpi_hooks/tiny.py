@@ -112,6 +112,9 @@ def tiny_pi0_fast_config(
 class TinyPi0FAST(_pi0_fast.Pi0FAST):
     """``openpi.models.pi0_fast.Pi0FAST`` built with a tiny Gemma config and SigLIP ``variant``."""
 
+    # its sample_actions only changes a default (read by the hooks), so serve's self-check accepts it
+    safe_jax_hook_compatible = True
+
     def __init__(
         self,
         config: _pi0_fast.Pi0FASTConfig,
