@@ -71,7 +71,8 @@ class OnlineConfig:
     rule: Rule = "quantile"
     gamma: float = 0.5
     """step size: of α_k for ``aci``, of w (in units of h) for ``quantile``. The defaults (quantile
-    tracking, γ = 0.5) were chosen on shifted synthetic streams: docs/online.md"""
+    tracking, γ = 0.5) were chosen on shifted synthetic streams for parts from calibration rollouts;
+    from a band alone (h = the band) the same rule chose γ = 0.2: docs/online.md"""
     per_task: bool = False
     """one slot per task (a new task starts from the calibrated band) instead of one for the deployment"""
     slots: int = 1
