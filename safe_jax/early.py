@@ -1,0 +1,127 @@
+"""Early-detection metrics: how soon, and for which kinds of failure, a detector raises its alarm.
+
+The headline ROC-AUC (:func:`safe_jax.metrics.auc_at_task_horizon`) reads the max score at
+T_task, the task's shortest rollout. A monitor is worth most when it alarms *early*, so:
+
+* ROC-AUC at fixed fractions of the task horizon: the max of s_t over the first
+  ``ceil(f · T_task)`` calls (at least one), for every f at once (vmapped). f = 1 is the headline.
+* ROC-AUC at fixed policy calls c: the max over the first c calls, over the rollouts still
+  running at call c (length ≥ c). A rollout that already ended is left out: LIBERO ends a rollout
+  at success, so keeping the short ones would let "still running" alone separate the classes.
+* Under a CP band (per α, vmapped over bands): the lead time of each failure with an event step
+  (``event call − first flag call``; > 0 = the alarm came before the failure was certain), in
+  policy calls and in seconds, and the TPR per failure mode (for the ``success`` mode, the FPR).
+
+Pure jnp, static shapes (pad + mask): rollouts are rows of ``scores [n, t]`` with ``mask``; failure
+modes are integer ids ``[n]`` (``-1`` = no mode, e.g. unlabelled), ``num_modes`` static.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from safe_jax import conformal, metrics
+
+Scores = Float[ArrayLike, "n t"]
+Mask = Bool[ArrayLike, "n t"]
+PerRollout = Int[ArrayLike, " n"]
+RolloutMask = Bool[ArrayLike, " n"]
+Fractions = Float[ArrayLike, " f"]
+Calls = Int[ArrayLike, " c"]
+Band = Float[ArrayLike, " t_band"]
+Bands = Float[ArrayLike, "a t_band"]
+PerFraction = Float[Array, " f"]
+PerCall = Float[Array, " c"]
+Horizons = Int[Array, "f n"]
+Lead = Float[Array, " n"]
+PerMode = Float[Array, " m"]
+
+
+def fraction_horizons(task_horizon: PerRollout, fractions: Fractions) -> Horizons:
+    """[f, n]: the number of calls ``ceil(f · T_task)`` (at least 1) each rollout is read up to."""
+    h = jnp.ceil(jnp.asarray(fractions, jnp.float32)[:, None] * jnp.asarray(task_horizon, jnp.float32)[None, :])
+    return jnp.maximum(h, 1).astype(jnp.int32)
+
+
+@jax.jit
+def auc_at_fractions(scores: Scores, mask: Mask, labels: PerRollout, task_horizon: PerRollout,
+                     fractions: Fractions, valid: RolloutMask | None = None) -> PerFraction:
+    """ROC-AUC of max_{t < ceil(f·T_task)} s_t, one per fraction ``f`` (failure = positive)."""
+    scores, mask = jnp.asarray(scores, jnp.float32), jnp.asarray(mask, bool)
+    valid = jnp.ones(jnp.shape(labels), bool) if valid is None else jnp.asarray(valid, bool)
+    horizons = fraction_horizons(task_horizon, fractions)
+    return jax.vmap(lambda h: metrics.auc_at_task_horizon(scores, mask, labels, h, valid))(horizons)
+
+
+@jax.jit
+def auc_at_calls(scores: Scores, mask: Mask, labels: PerRollout, calls: Calls,
+                 valid: RolloutMask | None = None) -> PerCall:
+    """ROC-AUC of max_{t < c} s_t over the rollouts still running at call ``c`` (length ≥ c), per ``c``."""
+    scores, mask = jnp.asarray(scores, jnp.float32), jnp.asarray(mask, bool)
+    valid = jnp.ones(jnp.shape(labels), bool) if valid is None else jnp.asarray(valid, bool)
+    lengths = mask.sum(-1)
+
+    def one(c):
+        horizon = jnp.full(lengths.shape, c, jnp.int32)
+        return metrics.auc_at_task_horizon(scores, mask, labels, horizon, valid & (lengths >= c))
+
+    return jax.vmap(one)(jnp.asarray(calls, jnp.int32))
+
+
+def lead_calls(scores: Scores, mask: Mask, band: Band, event_call: PerRollout) -> Lead:
+    """Per rollout, ``event_call − first flag`` in policy calls; NaN where there is no event
+    (``event_call < 0``) or no flag. Positive: the alarm came that many calls before the event."""
+    first = conformal.first_flag(jnp.asarray(scores, jnp.float32), jnp.asarray(mask, bool), jnp.asarray(band))
+    event = jnp.asarray(event_call, jnp.int32)
+    return jnp.where((first >= 0) & (event >= 0), (event - first).astype(jnp.float32), jnp.nan)
+
+
+def rate_by_mode(flagged: RolloutMask, mode: PerRollout, num_modes: int, valid: RolloutMask | None = None) -> PerMode:
+    """[m]: fraction of the rollouts of each mode that were flagged (NaN for a mode with none).
+    For failure modes this is the TPR per mode; for the success mode, the FPR."""
+    mode = jnp.asarray(mode, jnp.int32)
+    ok = (mode >= 0) if valid is None else (mode >= 0) & jnp.asarray(valid, bool)
+    ids = jnp.where(ok, mode, num_modes)  # an extra bucket for rollouts without a mode, dropped below
+    n = jax.ops.segment_sum(ok.astype(jnp.float32), ids, num_segments=num_modes + 1)[:num_modes]
+    hit = jax.ops.segment_sum((ok & jnp.asarray(flagged, bool)).astype(jnp.float32), ids,
+                              num_segments=num_modes + 1)[:num_modes]
+    return jnp.where(n > 0, hit / jnp.maximum(n, 1.0), jnp.nan)
+
+
+def mean_by_mode(values: Lead, mode: PerRollout, num_modes: int) -> PerMode:
+    """[m]: mean of the finite ``values`` of each mode's rollouts (NaN where a mode has none)."""
+    mode = jnp.asarray(mode, jnp.int32)
+    ok = (mode >= 0) & jnp.isfinite(values)
+    ids = jnp.where(ok, mode, num_modes)
+    n = jax.ops.segment_sum(ok.astype(jnp.float32), ids, num_segments=num_modes + 1)[:num_modes]
+    s = jax.ops.segment_sum(jnp.where(ok, values, 0.0), ids, num_segments=num_modes + 1)[:num_modes]
+    return jnp.where(n > 0, s / jnp.maximum(n, 1.0), jnp.nan)
+
+
+@functools.partial(jax.jit, static_argnames=("num_modes",))
+def early_cp_metrics(scores: Scores, mask: Mask, bands: Bands, event_call: PerRollout, mode: PerRollout,
+                     num_modes: int, seconds_per_call: float) -> dict[str, Array]:
+    """Under each row of ``bands`` (one per α): per rollout ``lead_calls`` / ``lead_s`` [a, n], and per
+    mode ``flag_rate`` (TPR per failure mode; FPR for success) [a, m], ``lead_calls_mean`` and
+    ``lead_s_mean`` [a, m] (over the flagged rollouts with an event), ``flagged_before_event`` [a, m]
+    (fraction of a mode's rollouts with an event whose first flag came at or before it)."""
+    scores, mask = jnp.asarray(scores, jnp.float32), jnp.asarray(mask, bool)
+
+    def one(band):
+        lead = lead_calls(scores, mask, band, event_call)
+        flagged = conformal.first_flag(scores, mask, band) >= 0
+        has_event = jnp.asarray(event_call) >= 0
+        return {
+            "lead_calls": lead,
+            "lead_s": lead * seconds_per_call,
+            "flag_rate": rate_by_mode(flagged, mode, num_modes),
+            "lead_calls_mean": mean_by_mode(lead, mode, num_modes),
+            "lead_s_mean": mean_by_mode(lead * seconds_per_call, mode, num_modes),
+            "flagged_before_event": rate_by_mode(lead >= 0, mode, num_modes, valid=has_event),
+        }
+
+    return jax.vmap(one)(jnp.asarray(bands, jnp.float32))
