@@ -238,11 +238,6 @@ def replay(cfg: OnlineConfig, parts: BandParts, scores: Scores, mask: Mask, labe
     return Replay(first=out["first"], w=out["w"], final=final)
 
 
-@jax.jit
-def _take(x: Array, orders: Array) -> Array:
-    return x[orders]
-
-
 def replay_orders(cfg: OnlineConfig, parts: BandParts, scores: Scores, mask: Mask, labels: PerEpisode,
                   tasks: PerEpisode, orders: Orders) -> Replay:
     """:func:`replay` of every stream order (rows of ``orders``: episode indices) and, when ``parts`` is
