@@ -127,7 +127,7 @@ def combine(per_split: Sequence[Mapping[str, StreamResult]]) -> dict[str, dict[s
 
 def table(combined: Mapping[str, Mapping[str, np.ndarray]], alphas: Sequence[float], *, note: str = "") -> str:
     """Markdown: one row per (α, method), FPR / TPR (×100) / T-det, mean ± std over streams."""
-    lines = ["| α | method | FPR on successes | |FPR − α| | TPR | T-det |", "|---|---|---|---|---|---|"]
+    lines = ["| α | method | FPR on successes | abs(FPR − α) | TPR | T-det |", "|---|---|---|---|---|---|"]
     for i, a in enumerate(alphas):
         for m, d in combined.items():
             f, t, td = (np.asarray(d[k][i], np.float64) for k in ("fpr", "tpr", "t_det"))
