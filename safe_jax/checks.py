@@ -1,7 +1,8 @@
 """Range checks for configuration values: one :class:`~safe_jax.errors.ConfigError` line naming
 the value, before any data is read or any training runs.
 
-The command configs call these from their ``__post_init__``, so the Python API gets the same
+The library's configs (``evaluate.SafeGrid`` / ``ProtocolConfig``, ``training.TrainConfig``) and
+the command configs call these from their ``__post_init__``, so the Python API gets the same
 checks as the command line. Values that are legal but almost surely a mistake (a learning rate
 above 1) give one :class:`ConfigWarning` instead.
 """
@@ -130,12 +131,11 @@ def train_config(t) -> None:
 
 
 def protocol(p) -> None:
-    """``evaluate.ProtocolConfig``: everything a protocol run would otherwise trip over hours later."""
+    """``evaluate.ProtocolConfig``'s own fields (its ``grid`` and ``train`` check themselves): what a
+    protocol run would otherwise trip over hours later."""
     if not p.models or any(m not in MODEL_KINDS for m in p.models):
         raise ConfigError(f"--models must be a non-empty selection of {', '.join(MODEL_KINDS)}, got {p.models}")
     seeds(p.seeds)
-    safe_grid(p.grid)
-    train_config(p.train)
     if p.lstm_epochs is not None:
         at_least(p.lstm_epochs, 1, name="--lstm-epochs")
     at_least(p.hidden, 1, name="--hidden")

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from jaxtyping import Float, Int
 import numpy as np
 
-from safe_jax import conformal, metrics, splits, training
+from safe_jax import checks, conformal, metrics, splits, training
 from safe_jax import detectors as det_lib
 from safe_jax.detectors import ModelKind
 from safe_jax.results import CPMetrics, GridPoint, MethodResult, SeedResult
@@ -47,6 +47,9 @@ class SafeGrid:
     l2s: tuple[float, ...] = (1e-3, 1e-2, 1e-1)
     init_seeds: tuple[int, ...] = (0,)
 
+    def __post_init__(self):
+        checks.safe_grid(self)  # one ConfigError line (empty, non-finite, lr <= 0) before any training
+
     def grid(self, seed_offset: int = 0) -> training.Grid:
         return training.Grid.product(self.lrs, self.l2s, tuple(s + seed_offset for s in self.init_seeds))
 
@@ -62,6 +65,9 @@ class ProtocolConfig:
     alphas: tuple[float, ...] = DEFAULT_ALPHAS
     alpha: float = 0.15  # the operating point reported in tables (paper App. C); calibrated even if not in alphas
     cp_seed: int = 0
+
+    def __post_init__(self):
+        checks.protocol(self)  # its own fields; grid and train check themselves
 
 
 def train_config_for(pcfg: ProtocolConfig, kind: ModelKind) -> training.TrainConfig:

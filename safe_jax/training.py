@@ -22,6 +22,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
+from safe_jax import checks
 from safe_jax import detectors as det_lib
 from safe_jax.detectors import ModelKind
 
@@ -45,6 +46,9 @@ class TrainConfig:
     b1: float = 0.9
     b2: float = 0.999
     eps: float = 1e-8
+
+    def __post_init__(self):
+        checks.train_config(self)  # epochs / batch >= 1, Adam's betas in [0, 1), eps > 0
 
 
 @dataclasses.dataclass(frozen=True)

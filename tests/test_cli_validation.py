@@ -61,7 +61,6 @@ TRAIN_CASES = {
     "alpha above 1": (["--alpha", "2.0"], "--alpha must be in (0, 1), got 2.0"),
     "alpha zero": (["--alpha", "0"], "--alpha must be in (0, 1), got 0.0"),
     "alpha nan": (["--alpha", "nan"], "--alpha must be in (0, 1), got nan"),
-    "alpha not calibrated": (["--alpha", "0.123"], "alpha 0.123 was not calibrated; calibrated alphas: [0.01,"),
     "no epochs": (["--epochs", "0"], "--epochs must be an integer >= 1, got 0"),
     "empty lrs": (["--lrs"], "--lrs is empty"),
     "empty l2s": (["--l2s"], "--l2s is empty"),
@@ -91,6 +90,13 @@ def test_the_python_api_gets_the_same_checks(tmp_path):
         Train(store=tmp_path, out=tmp_path / "x", alpha=1.5)
     with pytest.raises(ConfigError, match="--epochs must be"):
         Train(store=tmp_path, out=tmp_path / "x", train=evaluate.training.TrainConfig(epochs=0))
+    # the library's own configs check themselves
+    with pytest.raises(ConfigError, match="--lrs is empty"):
+        evaluate.SafeGrid(lrs=())
+    with pytest.raises(ConfigError, match=r"--alpha must be in \(0, 1\)"):
+        evaluate.ProtocolConfig(alpha=float("nan"))
+    with pytest.raises(ConfigError, match="--lstm-epochs must be"):
+        evaluate.ProtocolConfig(lstm_epochs=0)
 
 
 def test_an_absurd_learning_rate_warns_in_one_line(tmp_path, capsys):
@@ -201,6 +207,16 @@ def test_organism_rejects_bad_options(argv, message, tmp_path, capsys):
     assert cli.entry(["organism", *argv, "--out", str(out)]) == 1
     assert message in _one_error_line(capsys, "organism")
     assert not out.exists()
+
+
+def test_train_calibrates_its_alpha_even_off_the_grid(small_store, tmp_path):
+    # before: --alpha 0.123 saved a detector whose own α had no band (serve / evaluate failed later)
+    out = tmp_path / "det"
+    assert cli.entry(["train", "--store", str(small_store), "--out", str(out), "--epochs", "2", "--lrs", "1e-3",
+                      "--l2s", "1e-2", "--alpha", "0.123"]) == 0
+    det = checkpoint.load_detector(out)
+    assert det.alpha == pytest.approx(0.123) and det.band().shape == (det.bands.shape[1],)
+    assert det.bands.shape[0] == len(evaluate.DEFAULT_ALPHAS) + 1
 
 
 def test_train_overwrite_replaces_only_a_detector(small_store, tmp_path, capsys):

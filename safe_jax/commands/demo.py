@@ -10,7 +10,7 @@ from typing import Annotated
 
 import tyro
 
-from safe_jax import checks, evaluate, training
+from safe_jax import evaluate, training
 from safe_jax.commands.evaluate import baseline_extras, run_evaluation
 
 # Shorter than the paper's protocol so the demo fits minutes on 2 CPU cores: 300 epochs (paper:
@@ -32,9 +32,6 @@ class Demo:
     data: Path | None = None
     """rollout store to use instead of the embedded default"""
     protocol: Annotated[evaluate.ProtocolConfig, tyro.conf.OmitArgPrefixes] = DEMO_PROTOCOL
-
-    def __post_init__(self):
-        checks.protocol(self.protocol)
 
 
 def embedded_default() -> Path | None:

@@ -12,7 +12,7 @@ from typing import Annotated, Literal
 import numpy as np
 import tyro
 
-from safe_jax import checks, evaluate
+from safe_jax import evaluate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,9 +29,6 @@ class Evaluate:
     """evaluate this checkpoint instead of training (the protocol options are then unused)"""
     protocol: Annotated[evaluate.ProtocolConfig, tyro.conf.OmitArgPrefixes] = dataclasses.field(
         default_factory=evaluate.ProtocolConfig)
-
-    def __post_init__(self):
-        checks.protocol(self.protocol)
 
 
 def run_evaluation(batch, out: Path, pcfg: evaluate.ProtocolConfig, *, baselines: bool, store_name: str):

@@ -31,18 +31,16 @@ class Train:
     seed: int = 0
     """task-split seed (30% of tasks unseen)"""
     alpha: float = 0.15
-    """CP significance level the monitor will use (one of the calibrated grid, 0.01 ... 0.50)"""
+    """CP significance level the monitor will use (calibrated with the grid 0.01 ... 0.50)"""
     overwrite: bool = False
     """replace an existing detector at --out (never anything that is not a detector)"""
     grid: Annotated[evaluate.SafeGrid, tyro.conf.OmitArgPrefixes] = dataclasses.field(default_factory=evaluate.SafeGrid)
     train: Annotated[training.TrainConfig, tyro.conf.OmitArgPrefixes] = dataclasses.field(
         default_factory=training.TrainConfig)
 
-    def __post_init__(self):
+    def __post_init__(self):  # grid and train check themselves
         checks.seed(self.seed)
-        checks.safe_grid(self.grid)
-        checks.train_config(self.train)
-        checks.calibrated_alpha(self.protocol().alphas, self.alpha)
+        checks.alpha(self.alpha)
 
     def protocol(self) -> evaluate.ProtocolConfig:
         return evaluate.ProtocolConfig(models=(self.model,), seeds=(self.seed,), grid=self.grid, train=self.train,
@@ -62,7 +60,9 @@ def run(a: Train) -> Path:
     ev = batch.subset(split.eval_seen)
     s = evaluate.detector_scores(fit.config, fit.params, batch, split.eval_seen)
     succ = ev.labels == 0
-    bands = conformal.calibrate(s[succ], ev.lengths[succ], pcfg.alphas, length=batch.features.shape[1])
+    # the operating α is calibrated even if it is not on the grid, so the monitor can always use it
+    bands = conformal.calibrate(s[succ], ev.lengths[succ], evaluate.protocol_alphas(pcfg),
+                                length=batch.features.shape[1])
     meta = {"store": str(a.store), "split": split.to_json(), "chosen": fit.chosen,
             "eval_seen_auc": float(np.nanmax(fit.grid_auc_seen)), "train_seconds": time.time() - t0,
             "epochs": a.train.epochs}
