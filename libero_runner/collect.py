@@ -52,7 +52,8 @@ class CollectArgs:
     out: Path
     """Rollout store directory (created; an existing store is resumed)."""
     suite: str = "libero_10"
-    """libero_spatial | libero_object | libero_goal | libero_10 | libero_90."""
+    """Any suite in LIBERO's benchmark dict (base: libero_spatial | libero_object | libero_goal | libero_10 |
+    libero_90; LIBERO-PRO variants such as libero_object_swap run under their base suite's step budget)."""
     policy: PolicySpec = dataclasses.field(default_factory=PolicySpec)
     episodes_per_task: int = 50
     """Episodes per task, each from one of the task's fixed initial states (openpi: 50)."""
@@ -136,15 +137,11 @@ def suite_task_list(args: CollectArgs) -> tuple[suites.TaskInfo, ...]:
 
 
 def max_steps_for(args: CollectArgs) -> int:
-    if args.max_steps is not None:
-        if args.max_steps < 1:
-            raise suites.SuiteError(f"--max-steps must be >= 1, got {args.max_steps}")
-        return args.max_steps
-    if args.sim == "fake":
+    if args.max_steps is None and args.sim == "fake":
         from libero_runner import fake_sim
 
         return fake_sim.FAKE_MAX_STEPS
-    return suites.SUITE_MAX_STEPS[args.suite]
+    return suites.max_steps(args.suite, args.max_steps)  # a perturbed suite runs under its base suite's budget
 
 
 def plan_work(args: CollectArgs) -> list[WorkItem]:
@@ -160,6 +157,7 @@ def plan_work(args: CollectArgs) -> list[WorkItem]:
     items = []
     for tid in task_ids:
         task = tasks[tid]
+        suites.check_task(task)  # a LIBERO-PRO task whose upstream files this install lacks
         if args.episodes_per_task > task.num_init_states:
             raise suites.SuiteError(
                 f"--episodes-per-task {args.episodes_per_task} exceeds the {task.num_init_states} fixed "
@@ -211,7 +209,8 @@ def _episode_meta(args: CollectArgs, item: WorkItem, result: EpisodeResult, poli
         episode_index=item.episode,
         init_state_index=item.episode,
         seed=args.seed,
-        suite=args.suite,
+        **suites.suite_meta(args.suite),  # suite, suite_base, suite_variant
+        base_task_id=item.task.base_task_id,
         max_steps=max_steps_for(args),
         num_steps_wait=args.num_steps_wait,
         replan_steps=args.replan_steps,

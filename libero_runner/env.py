@@ -19,7 +19,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 import numpy as np
 
-from libero_runner.suites import TaskInfo, init_states
+from libero_runner.suites import TaskInfo, task_init_states
 
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 # openpi's LIBERO example: open gripper, no motion, while objects settle after the reset.
@@ -51,8 +51,9 @@ class LiberoEnv:
         self.render_every_step = render_every_step
         self.render_count = 0  # camera renders actually performed (one per camera)
         self._render = True
-        self._init_states = init_states(task.suite, task.task_id)
-        kwargs = dict(bddl_file_name=task.bddl_file, camera_heights=resolution, camera_widths=resolution)
+        self._privileged = None  # failure_modes.PrivilegedSpec, resolved on first use after a reset
+        self._init_states = task_init_states(task)  # refuses a task with missing resources
+        kwargs = {"bddl_file_name": task.bddl_file, "camera_heights": resolution, "camera_widths": resolution}
         if not cameras:  # physics only (e.g. for checks that need no images): no GL context at all
             kwargs.update(has_offscreen_renderer=False, use_camera_obs=False)
         self._env = OffScreenRenderEnv(**kwargs)
@@ -67,6 +68,22 @@ class LiberoEnv:
     def sim(self):
         return self._env.sim
 
+    def privileged_state(self) -> dict[str, np.ndarray]:
+        """The few simulator quantities the failure-mode labels need (libero_runner.failure_modes), now."""
+        from libero_runner import failure_modes
+
+        if self._privileged is None:
+            self._privileged = failure_modes.privileged_spec(self._env.env, self.task.bddl_file)
+        return failure_modes.read_privileged(self._env.sim, self._privileged)
+
+    def privileged_meta(self) -> dict:
+        """Which object each row of the privileged arrays is, the target's row and the goal region."""
+        from libero_runner import failure_modes
+
+        if self._privileged is None:
+            self._privileged = failure_modes.privileged_spec(self._env.env, self.task.bddl_file)
+        return self._privileged.meta()
+
     def reset(self, init_state_index: int) -> dict:
         """Reset to fixed initial state ``init_state_index``; the returned obs holds no frames
         (the policy is first queried after the wait steps)."""
@@ -75,6 +92,7 @@ class LiberoEnv:
                 f"init state {init_state_index} does not exist; task {self.task.task_id} has {len(self._init_states)}"
             )
         self._env.reset()  # a hard reset rebuilds the sim and re-installs the robosuite sensors
+        self._privileged = None  # body ids belong to the rebuilt sim
         if self.cameras:
             self._install_render_gate()
         self._render = self.render_every_step

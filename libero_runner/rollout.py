@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from libero_runner import failure_modes
 from libero_runner.env import DUMMY_ACTION
 from libero_runner.observation import camera_image, policy_request
 from libero_runner.policies import Policy, PolicyError, PolicyUnreachable
@@ -101,9 +102,13 @@ def run_episode(
     def frame(obs):
         return np.concatenate([camera_image(obs, "agentview", 256), camera_image(obs, "robot0_eye_in_hand", 256)], 1)
 
+    # a stand-in simulator (fake_sim) has no privileged state: its episodes carry no failure-mode label
+    record_privileged = callable(getattr(env, "privileged_state", None))
     try:
         stage = "reset"
         obs = env.reset(init_state_index)
+        if record_privileged:
+            meta.update(env.privileged_meta())
         stage = "step"
         done = False
         while t < limit:
@@ -120,6 +125,8 @@ def run_episode(
                 request[wire.RETURN_FEATURES] = p.return_features
                 if video:
                     frames.append(frame(obs))
+                # privileged simulator state at the same instant as the observation (failure-mode labels)
+                privileged = env.privileged_state() if record_privileged else {}
                 stage = "policy"
                 ts = time.perf_counter()
                 reply = policy.infer(request)
@@ -135,6 +142,7 @@ def run_episode(
                     meta["server_errors"].append({"env_step": t, "error": str(err)})
                 rec = _reply_arrays(reply)
                 rec["actions"] = actions.astype(np.float32)
+                rec.update({failure_modes.PREFIX + k: v for k, v in privileged.items()})
                 calls.append(rec)
                 env_steps.append(t)
                 plan.extend(actions[: p.replan_steps])
@@ -176,4 +184,6 @@ def run_episode(
     meta["infer_s"] = round(infer_s, 3)
     if meta["error"] is not None:
         meta["success"] = False  # an error is never a success (and is excluded from labels)
+    if record_privileged:
+        meta.update(failure_modes.label_meta(meta, arrays))
     return EpisodeResult(meta, arrays, frames)
