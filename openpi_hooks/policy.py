@@ -232,14 +232,22 @@ class MonitoredPolicy(_policy.BasePolicy):
     def infer(  # type: ignore[override]
         self, obs: dict, *, session: Session | None = None,
         noise: Float[np.ndarray, "*b h a"] | None = None,  # noqa: F722
+        arrived: float | None = None,
     ) -> dict:
         """openpi's outputs for ``obs`` plus the ``safe/*`` reply keys; ``noise`` (π0 only): the flow's
-        starting noise [H, a] (or [1, H, a]) instead of a draw from the policy's RNG."""
+        starting noise [H, a] (or [1, H, a]) instead of a draw from the policy's RNG; ``arrived``: when
+        the request arrived, on :meth:`clock` (default: now), so time spent queued behind another
+        client's call does not count as this client's idle gap."""
         session = self._default_session if session is None else session
+        arrived = self._clock() if arrived is None else arrived
         with self._lock:
-            return self._infer(obs, session, noise)
+            return self._infer(obs, session, noise, arrived)
 
-    def _infer(self, obs, session: Session, noise) -> dict:
+    def clock(self) -> float:
+        """The time source of the idle-gap rule."""
+        return self._clock()
+
+    def _infer(self, obs, session: Session, noise, arrived: float) -> dict:
         if not isinstance(obs, dict):
             raise ObservationError(f"observation must be a dict, got {type(obs).__name__}")
         request = {k: obs[k] for k in wire.REQUEST_KEYS if k in obs}
@@ -259,7 +267,7 @@ class MonitoredPolicy(_policy.BasePolicy):
         mon_params = self.monitor.params if self._monitor_active else None
         # decided on a copy: a call that fails below leaves the session as it was
         trial = dataclasses.replace(session)
-        self._next_episode(trial, request, prompt)
+        self._next_episode(trial, request, prompt, arrived)
         mon_state = trial.state if self._monitor_active else None
 
         start = time.monotonic()
@@ -342,7 +350,7 @@ class MonitoredPolicy(_policy.BasePolicy):
                 )
         return flat
 
-    def _next_episode(self, session: Session, request: dict, prompt: str | None) -> None:
+    def _next_episode(self, session: Session, request: dict, prompt: str | None, arrived: float) -> None:
         """Decide whether this call starts an episode (see the module docstring) and set up its carry."""
         episode_id = request.get(wire.EPISODE_ID)
         episode_id = None if episode_id is None else str(episode_id)
@@ -358,8 +366,8 @@ class MonitoredPolicy(_policy.BasePolicy):
         elif prompt != session.prompt:
             why = "prompt changed"
         elif (self.episode_idle_s is not None and session.last_reply_t is not None
-              and self._clock() - session.last_reply_t > self.episode_idle_s):
-            why = f"idle {self._clock() - session.last_reply_t:.1f} s > {self.episode_idle_s:g} s"
+              and arrived - session.last_reply_t > self.episode_idle_s):
+            why = f"idle {arrived - session.last_reply_t:.1f} s > {self.episode_idle_s:g} s"
         session.started_by = why
         if why:
             session.episode += 1

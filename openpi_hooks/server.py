@@ -135,8 +135,9 @@ class MonitoredPolicyServer(_openpi_server.WebsocketPolicyServer):
             try:
                 raw = await websocket.recv()
                 start = time.monotonic()
+                arrived = self._policy.clock()  # queueing behind another client is not this client's idle time
                 frame, call, latency = await loop.run_in_executor(
-                    self._infer_pool, self._answer, raw, session, prev_total_time
+                    self._infer_pool, self._answer, raw, session, prev_total_time, arrived
                 )
                 await websocket.send(frame)
                 if call is not None:
@@ -146,7 +147,7 @@ class MonitoredPolicyServer(_openpi_server.WebsocketPolicyServer):
                 logger.info("connection %d closed", conn_id)
                 break
 
-    def _answer(self, raw, session: Session, prev_total_time: float | None):
+    def _answer(self, raw, session: Session, prev_total_time: float | None, arrived: float):
         """On the inference thread: (frame to send, (observation, reply) or None on error, latency_s)."""
         start = time.monotonic()
         try:
@@ -156,7 +157,7 @@ class MonitoredPolicyServer(_openpi_server.WebsocketPolicyServer):
         if not isinstance(obs, dict):
             return "malformed observation: expected a msgpack-numpy encoded dict", None, 0.0
         try:
-            action = self._policy.infer(obs, session=session)
+            action = self._policy.infer(obs, session=session, arrived=arrived)
         except ObservationError as e:
             logger.warning("%s: %s", session.name, e)
             return str(e).splitlines()[0], None, 0.0
