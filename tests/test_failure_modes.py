@@ -177,3 +177,44 @@ def test_clean_expert_lifts_the_target_and_succeeds():
     assert not np.delete(held, k, axis=1).any(), "another object shows as held"
     # the same episode labelled as if it had failed at the end: the target was lifted and set down in the basket
     assert fm.label_episode(arrays, success=False, target_index=k)["failure_mode"] == "timeout"
+
+
+# ----------------------------------------------------------------------------- the variant × mode table
+
+
+def _write(root, suite, task, ep, mode, error=None):
+    from safe_jax.store import RolloutWriter
+
+    meta = {"task_id": task, "episode_index": ep, "success": mode == "success", "error": error, "instruction": "i",
+            "task_name": "t", "init_state_index": ep, "seed": 7, "suite": suite, "failure_mode": mode}
+    arrays = {"env_step": np.arange(2, dtype=np.int32), "actions": np.zeros((2, 1, 7), np.float32)}
+    RolloutWriter(root).write_episode(meta, arrays)
+
+
+def test_summary_by_mode_counts_every_episode_by_variant(tmp_path, capsys):
+    from libero_runner.organism import summary
+    from libero_runner.organism.cli import main
+
+    a, b = tmp_path / "base", tmp_path / "swap"
+    for ep, mode in enumerate(["success", "drop", "drop", "no_grasp"]):
+        _write(a, "libero_object", 0, ep, mode)
+    _write(a, "libero_object", 0, 9, None, error="env: boom")
+    for ep, mode in enumerate(["wrong_object", "success", None]):  # None: recorded without privileged state
+        _write(b, "libero_object_swap", 1, ep, mode)
+    counts = summary.count_stores_by_mode([b, a])
+    assert list(counts) == ["libero_object", "libero_object_swap"]  # the base first, whatever the order given
+    assert counts["libero_object"] == {"success": 1, "drop": 2, "no_grasp": 1, "errors": 1}
+    text = summary.mode_markdown(counts, title="t")
+    modes = "success | drop | wrong_object | knocked_over | no_grasp | timeout | no label | errors"
+    assert f"| suite | variant | {modes} | episodes |" in text
+    assert "| libero_object | base | 1 | 2 | 0 | 0 | 1 | 0 | 0 | 1 | 5 |" in text
+    assert "| libero_object_swap | swap | 1 | 0 | 1 | 0 | 0 | 0 | 1 | 0 | 3 |" in text
+    assert "| **all** | | **2** | **2** | **1** | **0** | **1** | **0** | **1** | **1** | **8** |" in text
+    with pytest.raises(ValueError, match="appears twice"):
+        summary.count_stores_by_mode([a, a])
+    out = tmp_path / "modes.md"
+    with pytest.raises(SystemExit) as e:
+        main(["summary", "--stores", str(a), str(b), "--by-mode", "--out", str(out)])
+    assert e.value.code == 0
+    assert out.read_text() == summary.mode_markdown(counts, title="episodes by suite variant × failure mode")
+    capsys.readouterr()

@@ -5,6 +5,7 @@
     safe-jax organism train --demos runs/organism/demos --out runs/organism/pi0 --tasks 0-6
     safe-jax organism rollouts --policy runs/organism/pi0 --out runs/organism/rollouts --episodes-per-task 20
     safe-jax organism summary --stores runs/organism/rollouts --seen 0-6   # per-task success table
+    safe-jax organism summary --stores runs/organism/v2/* --by-mode       # episodes by suite variant × failure mode
     python -m libero_runner.organism.cli ...                              # the same without safe-jax
 
 Every stage resumes: ``demos`` skips the episodes already in its store, ``train`` continues
@@ -119,9 +120,12 @@ class Summary:
     stores: tuple[Path, ...]
     seen: str = "0-6"
     """the tasks the policy was trained on"""
-    title: str = "success per task"
+    title: str | None = None
+    """table title (default: 'success per task', or 'episodes by suite variant × failure mode' with --by-mode)"""
     out: Path | None = None
     """markdown file to write (default: print only)"""
+    by_mode: bool = False
+    """episodes by suite variant × failure mode (the labels the collector stored) instead of success per task"""
 
 
 def _check_noise_and_seed(args: Expert | Demos) -> None:
@@ -136,8 +140,13 @@ def run_summary(args: Summary) -> int:
     from safe_jax.store import StoreError
 
     try:
-        seen = suites.parse_range(args.seen, 10**6, "task")
-        text = _summary.markdown(_summary.count_stores(args.stores), seen=seen, title=args.title)
+        if args.by_mode:
+            title = args.title or "episodes by suite variant × failure mode"
+            text = _summary.mode_markdown(_summary.count_stores_by_mode(args.stores), title=title)
+        else:
+            seen = suites.parse_range(args.seen, 10**6, "task")
+            text = _summary.markdown(_summary.count_stores(args.stores), seen=seen,
+                                     title=args.title or "success per task")
     except SafeJaxError:
         raise
     except ValueError as e:  # count_stores: an episode in two of the stores
@@ -314,7 +323,7 @@ STAGES = {c.name: c for c in (
             "libero_runner.organism.train_cli:main"),
     Command("rollouts", "run the trained π0 under openpi's LIBERO protocol into a rollout store with features",
             "libero_runner.organism.cli:rollouts_main"),
-    Command("summary", "per-task success rates over one or more stores, as markdown",
+    Command("summary", "per-task success rates (or, --by-mode, episodes by suite variant × failure mode), as markdown",
             "libero_runner.organism.cli:summary_main"),
 )}
 

@@ -1,11 +1,13 @@
-"""Per-task success rates of a set of rollout stores, as the organism report shows them.
+"""Per-task success rates of a set of rollout stores, and episodes by suite variant × failure mode.
 
 Counts every episode the manifests hold (errors apart, and listed): the rate is over all
-episodes run, never a chosen subset.
+episodes run, never a chosen subset; the failure modes are the labels the collector stored
+(libero_runner.failure_modes), never recomputed here.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterable, Sequence
 import dataclasses
 from pathlib import Path
@@ -67,4 +69,60 @@ def markdown(counts: Sequence[TaskCount], *, seen: Iterable[int], title: str) ->
         if members:
             s, n = sum(c.successes for c in members), sum(c.episodes for c in members)
             lines.append(f"| **all {group}** | | | **{s} / {n}** | **{s / max(n, 1):.0%}** |")
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------- failure modes by suite variant
+
+NO_LABEL = "no label"
+"""episodes recorded without privileged state (older stores, stand-in simulators)"""
+ERRORS = "errors"
+
+
+def count_by_variant_mode(records: Iterable[dict]) -> dict[str, Counter]:
+    """{suite: Counter(failure mode)} over every record; an errored episode counts under ``errors``."""
+    acc: dict[str, Counter] = {}
+    for r in records:
+        suite = str(r.get("suite") or "?")
+        if r.get("error"):
+            mode = ERRORS
+        else:
+            mode = r.get("failure_mode") or NO_LABEL
+        acc.setdefault(suite, Counter())[mode] += 1
+    return dict(sorted(acc.items(), key=lambda kv: (suites_base_order(kv[0]), kv[0])))
+
+
+def suites_base_order(suite: str) -> tuple:
+    """Base suites first, each followed by its variants."""
+    from libero_runner.suites import base_suite
+
+    base = base_suite(suite) or suite
+    return (base, suite != base)
+
+
+def count_stores_by_mode(stores: Sequence[str | Path]) -> dict[str, Counter]:
+    recs = [r for s in stores for r in read_manifest(s)]
+    keys = [(r.get("suite"), r["key"]) for r in recs]
+    if len(set(keys)) != len(keys):
+        raise ValueError("an episode (suite, key) appears twice in the stores; pass disjoint shards")
+    return count_by_variant_mode(recs)
+
+
+def mode_markdown(counts: dict[str, Counter], *, title: str) -> str:
+    """Episodes by suite variant (rows) × failure mode (columns), with totals; nothing filtered."""
+    from libero_runner.failure_modes import MODES, UNLABELLED
+    from libero_runner.suites import suite_meta
+
+    extra = [m for m in (UNLABELLED, NO_LABEL, ERRORS) if any(c[m] for c in counts.values())]
+    other = sorted({m for c in counts.values() for m in c} - set(MODES) - set(extra))
+    cols = [*MODES, *other, *extra]
+    lines = [f"**{title}**", "", "| suite | variant | " + " | ".join(cols) + " | episodes |",
+             "|---|---|" + "---|" * (len(cols) + 1)]
+    total: Counter = Counter()
+    for suite, c in counts.items():
+        variant = suite_meta(suite)["suite_variant"]
+        variant = "base" if variant == "" else (variant or "–")
+        lines.append(f"| {suite} | {variant} | " + " | ".join(str(c[m]) for m in cols) + f" | {sum(c.values())} |")
+        total.update(c)
+    lines.append("| **all** | | " + " | ".join(f"**{total[m]}**" for m in cols) + f" | **{sum(total.values())}** |")
     return "\n".join(lines) + "\n"
