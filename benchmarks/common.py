@@ -3,14 +3,14 @@ writing a JSON of raw figures plus a markdown summary."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 import json
 import os
+from pathlib import Path
 import statistics
 import time
-from collections.abc import Callable
-from pathlib import Path
 
-from safe_jax.report import machine  # noqa: F401  (re-exported for the benchmark scripts)
+from safe_jax.report import machine
 
 
 def interleaved(fns: dict[str, Callable[[], object]], *, warmup: int = 2, reps: int = 7) -> dict[str, dict]:
@@ -37,6 +37,6 @@ def write(out_dir: str | os.PathLike, name: str, figures: dict, markdown: str) -
     j.write_text(json.dumps(figures, indent=1))
     m = out / f"{name}.md"
     mach = figures["machine"]
-    m.write_text(f"# {name}\n\nMachine: {mach['cpu_model']}, {mach['cores']} cores, jax devices {mach.get('jax_devices')}"
-                 f" (load {mach.get('load_avg_1m')})\n\n{markdown}\n")
+    m.write_text(f"# {name}\n\nMachine: {mach['cpu_model']}, {mach['cores']} cores, "
+                 f"jax devices {mach.get('jax_devices')} (load {mach.get('load_avg_1m')})\n\n{markdown}\n")
     return j, m

@@ -12,8 +12,8 @@ times ``--epochs`` epochs (after a compile-warm-up) and reports the per-epoch ti
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
+import time
 
 import jax
 import jax.numpy as jnp
@@ -74,8 +74,10 @@ def main(args: Args) -> dict:
     peak = matmul_peak_gflops(args.peak_n)
     figs = {"setting": dataclasses.asdict(args) | {"out": str(args.out)}, "matmul_peak_gflops": peak, "models": {}}
     lines = [f"fp32 matmul peak ({args.peak_n}²): **{peak:.1f} GFLOP/s**", "",
-             f"Data: {args.rollouts} rollouts × {args.steps} steps × {args.dim}-d, full batch; {args.epochs} epochs timed.", "",
-             f"| model | 1 run: s/epoch | 1000-epoch run (extrapolated) | GFLOP/s | % of peak | grid ×{args.grid} vmapped | {args.grid} sequential | speed-up |",
+             f"Data: {args.rollouts} rollouts × {args.steps} steps × {args.dim}-d, full batch; "
+             f"{args.epochs} epochs timed.", "",
+             "| model | 1 run: s/epoch | 1000-epoch run (extrapolated) | GFLOP/s | % of peak "
+             f"| grid ×{args.grid} vmapped | {args.grid} sequential | speed-up |",
              "|---|---|---|---|---|---|---|---|"]
     for kind in args.models:
         cfg = DetectorConfig(kind=kind, input_dim=args.dim)
@@ -101,8 +103,8 @@ def main(args: Args) -> dict:
             "pct_peak_grid": 100 * grid_gflops / peak,
             "grid_vmapped_s": tg, "grid_sequential_s": ts, "grid_speedup": ts / tg, "grid_size": args.grid,
         }
-        lines.append(f"| {kind} | {per_epoch:.3f} | {per_epoch * 1000:.0f} s | {gflops:.1f} | {100 * gflops / peak:.0f}% "
-                     f"| {tg:.2f} s | {ts:.2f} s | {ts / tg:.2f}× |")
+        lines.append(f"| {kind} | {per_epoch:.3f} | {per_epoch * 1000:.0f} s | {gflops:.1f} "
+                     f"| {100 * gflops / peak:.0f}% | {tg:.2f} s | {ts:.2f} s | {ts / tg:.2f}× |")
     common.write(args.out, "training", figs, "\n".join(lines))
     print("\n".join(lines))
     return figs

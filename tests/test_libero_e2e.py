@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -83,7 +83,8 @@ def tiny_pi0_server():
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO / ".cache" / "jax"))
     env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     env.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
-    log = open(Path(os.environ.get("TMPDIR", "/tmp")) / f"tiny_pi0_server_{port}.log", "w")
+    # kept open for the server process's lifetime (closed after it stops), so no context manager
+    log = open(Path(os.environ.get("TMPDIR", "/tmp")) / f"tiny_pi0_server_{port}.log", "w")  # noqa: SIM115
     proc = subprocess.Popen([sys.executable, "-m", "openpi_hooks.serve", "--host", "127.0.0.1", "--port", str(port),
                              "policy:tiny", "--policy.model", "pi0"], cwd=REPO, env=env, stdout=log,
                             stderr=subprocess.STDOUT)

@@ -21,8 +21,11 @@ from libero_runner.organism.demos import DEMO_KIND  # noqa: E402
 from safe_jax.store import RolloutWriter  # noqa: E402
 
 SPEC = M.ModelSpec()
-INSTRUCTIONS = {0: "pick up the alphabet soup and place it in the basket", 1: "pick up the butter and place it in the basket",
-                2: "pick up the milk and place it in the basket"}
+INSTRUCTIONS = {
+    0: "pick up the alphabet soup and place it in the basket",
+    1: "pick up the butter and place it in the basket",
+    2: "pick up the milk and place it in the basket",
+}
 
 
 def _write_demo(writer, task_id, episode, *, success=True, T_rec=6, R=5, seed=0):
@@ -71,7 +74,8 @@ def test_training_set_holds_only_successful_seen_demos_through_openpi_transforms
     assert sorted(data.episode_keys) == ["task000_ep0000", "task001_ep0000"]
     assert len(data) == 12 and sorted(set(data.task_ids.tolist())) == [0, 1]
     assert data.images["base_0_rgb"].shape == (12, 224, 224, 3) and data.images["base_0_rgb"].dtype == np.uint8
-    assert data.actions.shape == (12, SPEC.action_horizon, SPEC.action_dim) and data.state.shape == (12, SPEC.action_dim)
+    assert data.actions.shape == (12, SPEC.action_horizon, SPEC.action_dim)
+    assert data.state.shape == (12, SPEC.action_dim)
     # un-normalising gives back the expert's clean action chunks (7-D, zero-padded to 8)
     st = data.norm_stats["actions"]
     first = data.actions[data.task_ids == 0][0]
@@ -93,7 +97,8 @@ OPTIM = T.OptimConfig(batch_size=4, num_steps=12, peak_lr=2e-3, warmup_steps=1, 
 
 
 def _train_kwargs(root):
-    return dict(store=root, tasks=(0, 1), spec=SPEC, optim=OPTIM, save_every=100, log_every=100, progress=False)
+    return {"store": root, "tasks": (0, 1), "spec": SPEC, "optim": OPTIM, "save_every": 100, "log_every": 100,
+            "progress": False}
 
 
 @pytest.fixture(scope="module")

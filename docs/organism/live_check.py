@@ -1,7 +1,11 @@
 """Compare the live monitor outputs a `--detector` rollout run stored with the offline detector on the same features."""
-import numpy as np, json
+import json
+
+import numpy as np
+
 from safe_jax import checkpoint, evaluate
 from safe_jax.store import load_rollouts, read_manifest
+
 F = "pi0/pre_velocity:hori=first,diff=last"
 live = load_rollouts("runs/organism/live", F, extras=("monitor/score", "monitor/flag", "monitor/threshold"))
 ref = load_rollouts("runs/organism/roll_b", F)
@@ -19,5 +23,6 @@ for i, k in enumerate(live.keys):
     same = ref.lengths[j] == T and np.allclose(ref.features[j, :T], live.features[i, :T], atol=1e-5)
     fl = live.extras["monitor/flag"].reshape(s.shape)[i, :T].astype(bool)
     first = int(np.argmax(fl)) if fl.any() else None
-    print(k, "success" if live.labels[i] == 0 else "failure", f"T={T}", "same episode as roll_b:", same, "first flag at step", first)
+    outcome = "success" if live.labels[i] == 0 else "failure"
+    print(k, outcome, f"T={T}", "same episode as roll_b:", same, "first flag at step", first)
 print(json.dumps(read_manifest("runs/organism/live")[0]["server_detector"])[:300])
