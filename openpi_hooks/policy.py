@@ -53,13 +53,13 @@ logger = logging.getLogger(__name__)
 
 OnError = Literal["flag", "ignore"]
 
-# Why 3 s: openpi's LIBERO example queries the policy every 5 env steps; with two 256² cameras a step
-# takes 205–240 ms here (platform notes), so calls of one episode are <= ~1.2 s apart (reply to next
-# request; the server's own inference time is not counted). Between two episodes it rebuilds the sim
-# (reset + set_init_state, 3–4 s) and then steps 10 "wait" actions without asking the policy (~2 s),
-# so >= ~5 s pass. 3 s splits the second and never the first, with a 2.5x margin for a loaded client.
-# A faster simulator narrows that gap: such a client should send episode ids (see the README).
-DEFAULT_EPISODE_IDLE_S = 3.0
+# Why 5 s: openpi's LIBERO example queries the policy every 5 env steps and renders every step. Measured
+# here (tests/test_pi05_serving.py, real simulator, 2 shared cores) from a reply to the next request:
+# 1.6–2.2 s within an episode (5 rendered steps), 11.3 s between two episodes (the last 5 steps, the env
+# reset that rebuilds the sim, 10 rendered "wait" steps that do not ask the policy). 5 s sits at their
+# geometric middle, a ~2.3x margin on either side. The server's own inference time is not counted. A
+# faster simulator narrows the gap: such a client should send episode ids (see the README).
+DEFAULT_EPISODE_IDLE_S = 5.0
 
 
 class ObservationError(SafeJaxError, ValueError):

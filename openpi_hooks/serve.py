@@ -96,8 +96,9 @@ class Args:
     """require `Authorization: Api-Key <key>` (openpi_client's api_key=); default: $SAFE_JAX_API_KEY if set"""
     max_message_mb: float = 16.0
     """largest request frame accepted (MB); the largest openpi observation (4 cameras 480x640) is ~4 MB"""
-    episode_idle_s: float = 3.0
-    """a gap longer than this between a reply and the next request starts a new monitor episode (0: never)"""
+    episode_idle_s: float = 5.0
+    """a gap longer than this between a reply and the next request starts a new monitor episode (0: never);
+    5 s: openpi's LIBERO example pauses 11 s for an env reset, 2 s between calls (openpi_hooks.policy)"""
     record: bool = False
     """record every call's inputs and outputs to ./policy_records (openpi's PolicyRecorder)"""
     skip_self_check: bool = False
