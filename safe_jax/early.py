@@ -18,13 +18,20 @@ modes are integer ids ``[n]`` (``-1`` = no mode, e.g. unlabelled), ``num_modes``
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping, Sequence
 import functools
 
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
+import numpy as np
 
 from safe_jax import conformal, metrics
+
+FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+"""fractions of T_task the tables report"""
+CALLS = (1, 3, 5, 10)
+"""fixed policy calls the tables report (docs/organism.md's v1 figures are at these)"""
 
 Scores = Float[ArrayLike, "n t"]
 Mask = Bool[ArrayLike, "n t"]
@@ -39,6 +46,7 @@ PerCall = Float[Array, " c"]
 Horizons = Int[Array, "f n"]
 Lead = Float[Array, " n"]
 PerMode = Float[Array, " m"]
+PerRolloutNp = Int[np.ndarray, " n"]
 
 
 def fraction_horizons(task_horizon: PerRollout, fractions: Fractions) -> Horizons:
@@ -125,3 +133,14 @@ def early_cp_metrics(scores: Scores, mask: Mask, bands: Bands, event_call: PerRo
         }
 
     return jax.vmap(one)(jnp.asarray(bands, jnp.float32))
+
+
+def encode_modes(records: Iterable[Mapping], names: Sequence[str]) -> tuple[PerRolloutNp, PerRolloutNp]:
+    """(mode id [n], event call [n]) from episode metadata (``failure_mode``, ``failure_event_call``):
+    the id is the mode's index in ``names``, -1 for a mode not in it or none; the event is -1 where absent."""
+    ids, events = [], []
+    for r in records:
+        mode, event = r.get("failure_mode"), r.get("failure_event_call")
+        ids.append(names.index(mode) if mode in names else -1)
+        events.append(-1 if event is None else int(event))
+    return np.asarray(ids, np.int32), np.asarray(events, np.int32)

@@ -79,3 +79,12 @@ def test_rate_by_mode_ignores_rollouts_without_a_mode_and_reports_empty_modes_as
     flagged = np.array([True, False, True, True])
     mode = np.array([0, 0, -1, 2])  # the unlabelled rollout (-1) is flagged but must not count anywhere
     np.testing.assert_array_equal(np.asarray(early.rate_by_mode(flagged, mode, 3)), [0.5, NAN, 1.0])
+
+
+def test_encode_modes_from_episode_metadata():
+    names = ("success", "drop", "wrong_object")
+    recs = [{"failure_mode": "drop", "failure_event_call": 7}, {"failure_mode": "success", "failure_event_call": None},
+            {"failure_mode": "unlabelled"}, {}]
+    ids, events = early.encode_modes(recs, names)
+    np.testing.assert_array_equal(ids, [1, 0, -1, -1])
+    np.testing.assert_array_equal(events, [7, -1, -1, -1])
