@@ -244,3 +244,30 @@ def test_record_observer_writes_openpi_policy_records(tmp_path, policy):
     data = np.load(tmp_path / "rec" / "step_0.npy", allow_pickle=True).item()
     np.testing.assert_array_equal(data["outputs/actions"], reply["actions"])
     assert data["inputs/prompt"] == obs["prompt"] and int(data["outputs/safe/step"]) == 0
+
+
+def test_cli_refuses_a_pi0_detector_on_a_pi05_policy_in_one_line(tmp_path, capsys):
+    """Through the dispatcher, as a user runs it: one error line, exit 1, nothing served."""
+    import logging
+
+    from safe_jax import checkpoint, cli, evaluate
+    from safe_jax import detectors as D
+
+    cfg = D.DetectorConfig(kind="mlp", input_dim=64, hidden=4)
+    _, params = D.split_params(cfg, 0)
+    alphas = np.asarray(evaluate.DEFAULT_ALPHAS)
+    det = checkpoint.save_detector(tmp_path / "pi0_det", cfg, params, feature_name=FEATURE, alphas=alphas,
+                                   bands=np.ones((alphas.size, 8), np.float32), alpha=0.15)
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    try:
+        code = cli.entry(["serve", "--host", "127.0.0.1", "--port", "0", "--detector", str(det),
+                          "policy:tiny", "--policy.model", "pi05"])
+    finally:
+        root.handlers[:] = handlers
+        root.setLevel(level)
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("safe-jax ")]
+    assert code == 1 and len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith("safe-jax serve: error: detector does not fit this policy")
+    assert "pi05" in lines[0] and "pi0/pre_velocity" in lines[0]
