@@ -11,16 +11,25 @@ rollout's last value), split D1 = first ⌊0.3·n⌋ (after a seeded shuffle), D
           = max_{i∈D1: e_i ≤ γ} |y_i(t) − μ(t)|,  γ = k-th smallest e_i   otherwise
     h(t) += 1e-8
     R_j   = max_t (y_j(t) − μ(t)) / h(t)               (j ∈ D2)
-    w     = quantile(R, 1 − α)  (linear interpolation)
+    w     = quantile(R, 1 − α)  (linear interpolation; ``quantile="authors"``, the default)
+          = R_(k2), k2 = ⌈(n2 + 1)(1 − α)⌉-th smallest, +inf if k2 > n2   (``quantile="conservative"``)
     band(t) = μ(t) + w·h(t)
 
-A rollout is flagged at the first t with s_t ≥ band(t). All α are calibrated in one vmapped call.
+The authors' code (and this module's default) takes numpy's interpolated quantile; the paper's
+coverage guarantee P(new success inside the band) ≥ 1 − α needs the finite-sample index
+(``"conservative"``): at n2 = 28, α = 0.15 the interpolated band covers ≈ 0.82 in expectation.
+
+:func:`first_flag` flags the first t with s_t ≥ band(t) by default (the online monitor's rule,
+kept so offline and streaming flags agree bit for bit); ``strict=True`` is the paper's s_t > δ_t,
+what :func:`safe_jax.metrics.cp_metrics` uses. All α are calibrated in one vmapped call.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 import dataclasses
+import functools
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +38,8 @@ import numpy as np
 
 D1_FRACTION = 0.3
 H_EPS = 1e-8
+QuantileRule = Literal["authors", "conservative"]
+QUANTILE_RULES: tuple[str, ...] = ("authors", "conservative")
 
 # Shapes (jaxtyping; n rollouts, t steps, a calibrated α). Named rather than inline: ruff reads
 # a string inside an annotation as a forward reference (F722).
@@ -55,7 +66,15 @@ def pad_with_last(scores: Scores, lengths: Lengths, length: int | None = None) -
     return jnp.take_along_axis(scores, idx, axis=1)
 
 
-def _band_one_alpha(y1: jax.Array, y2: jax.Array, alpha: jax.Array):
+def conservative_quantile(r: jax.Array, alpha: jax.Array) -> jax.Array:
+    """The ⌈(n + 1)(1 − α)⌉-th smallest of ``r`` (+inf when that index exceeds n): the split-conformal
+    quantile under which a new exchangeable ratio is ≤ it with probability ≥ 1 − α."""
+    n = r.shape[0]
+    k = jnp.ceil((n + 1) * (1.0 - alpha) - 1e-6).astype(jnp.int32)  # tolerance: α is stored as float32
+    return jnp.where(k > n, jnp.inf, jnp.sort(r)[jnp.clip(k - 1, 0, n - 1)])
+
+
+def _band_one_alpha(y1: jax.Array, y2: jax.Array, alpha: jax.Array, quantile: str = "authors"):
     n1 = y1.shape[0]
     mu = y1.mean(0)
     dev = jnp.abs(y1 - mu)  # [n1, T]
@@ -65,7 +84,10 @@ def _band_one_alpha(y1: jax.Array, y2: jax.Array, alpha: jax.Array):
     keep = jnp.where(k > n1, True, e <= gamma)
     h = jnp.max(jnp.where(keep[:, None], dev, -jnp.inf), axis=0) + H_EPS
     r = jnp.max((y2 - mu) / h, axis=1)
-    w = jnp.quantile(r, 1.0 - alpha)  # numpy's default "linear" method
+    if quantile == "conservative":
+        w = conservative_quantile(r, alpha)
+    else:
+        w = jnp.quantile(r, 1.0 - alpha)  # numpy's default "linear" method, as the authors
     return mu + w * h
 
 
@@ -115,19 +137,25 @@ def with_alpha(alphas: Sequence[float], alpha: float) -> tuple[float, ...]:
         return tuple(sorted([*alphas, float(alpha)]))
 
 
-@jax.jit
-def _calibrate(y: jax.Array, perm: jax.Array, alphas: jax.Array):
+@functools.partial(jax.jit, static_argnames=("quantile",))
+def _calibrate(y: jax.Array, perm: jax.Array, alphas: jax.Array, quantile: str = "authors"):
     y = y[perm]
     n1 = int(np.floor(D1_FRACTION * y.shape[0]))
-    return jax.vmap(_band_one_alpha, in_axes=(None, None, 0))(y[:n1], y[n1:], alphas)
+    band = functools.partial(_band_one_alpha, quantile=quantile)
+    return jax.vmap(band, in_axes=(None, None, 0))(y[:n1], y[n1:], alphas)
 
 
 def calibrate(
-    scores: Scores, lengths: Lengths, alphas: Alphas, *, seed: int = 0, length: int | None = None
+    scores: Scores, lengths: Lengths, alphas: Alphas, *, seed: int = 0, length: int | None = None,
+    quantile: QuantileRule = "authors",
 ) -> Bands:
     """Bands for every α from successful calibration rollouts ``scores`` (valid to ``lengths``).
 
-    ``length`` sets the band's horizon (default: the longest calibration rollout)."""
+    ``length`` sets the band's horizon (default: the longest calibration rollout); ``quantile``
+    picks w's rule (module docstring): a ``"conservative"`` band can be +inf (never flags) when
+    D2 is too small for the α."""
+    if quantile not in QUANTILE_RULES:
+        raise ValueError(f"unknown CP quantile rule {quantile!r}; expected one of {list(QUANTILE_RULES)}")
     scores = np.asarray(scores, np.float32)
     lengths = np.asarray(lengths)
     alphas = np.atleast_1d(np.asarray(alphas, np.float32))
@@ -143,7 +171,7 @@ def calibrate(
     T = int(lengths.max()) if length is None else int(length)
     y = pad_with_last(jnp.asarray(scores), jnp.asarray(lengths), T)
     perm = jax.random.permutation(jax.random.key(seed), n)
-    upper = _calibrate(y, perm, jnp.asarray(alphas))
+    upper = _calibrate(y, perm, jnp.asarray(alphas), quantile)
     return Bands(alphas=alphas, upper=np.asarray(upper))
 
 
@@ -154,8 +182,9 @@ def extend_band(band: AnyBands, length: int) -> ExtendedBands:
     return band[..., idx]
 
 
-def first_flag(scores: Scores, mask: Mask, band: Band) -> FirstFlags:
-    """Per rollout, the index of the first valid step with s_t ≥ band(t), or -1 if never."""
+def first_flag(scores: Scores, mask: Mask, band: Band, *, strict: bool = False) -> FirstFlags:
+    """Per rollout, the index of the first valid step with s_t ≥ band(t) (``strict``: s_t > band(t),
+    the paper's rule), or -1 if never."""
     b = extend_band(band, scores.shape[-1])
-    hit = (scores >= b) & mask
+    hit = ((scores > b) if strict else (scores >= b)) & mask
     return jnp.where(hit.any(-1), jnp.argmax(hit, axis=-1), -1).astype(jnp.int32)

@@ -3,11 +3,22 @@
 * ROC-AUC of the max-so-far score at T_task, the task's minimum rollout length: LIBERO ends a
   rollout at success, so failures are always longest and ``s_t = t`` would otherwise be a
   perfect detector. Failure = positive class.
-* Under a CP band: TPR, TNR, balanced accuracy, T-det (first flag / rollout length; an
-  undetected failure counts as 1), for every α.
+* Under a CP band: TPR, TNR, balanced accuracy, T-det, for every α. A rollout is flagged at the
+  first step with s_t > δ_t (the paper's strict rule, §4). T-det (paper: "the relative timestep
+  where s_t > δ_t for the first time", 1 if never, averaged over failures) is, by default,
+  (first flagged step + 1) / the rollout's own length, so a flag at a rollout's last step is 1,
+  like no flag (``t_det_norm="own"``); ``"longest"`` divides by the longest rollout of the
+  evaluated set, as the authors' code does.
+* After a rollout ended: by default only the steps that ran are tested (``after_end="stop"``);
+  the authors' "by final end" rule (``"hold_last"``) keeps testing the rollout's last score
+  against the band up to the longest rollout, so a success whose last score sits under a band
+  that later falls becomes a false positive.
 """
 
 from __future__ import annotations
+
+import functools
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +43,9 @@ AUC = Float[Array, ""]
 Curve = Float[np.ndarray, " k"]  # one point per distinct threshold (+ the origin)
 PerRolloutNp = Int[np.ndarray, " n"]
 RolloutValues = Float[ArrayLike, " n"]
+
+TDetNorm = Literal["own", "longest"]
+AfterEnd = Literal["stop", "hold_last"]
 
 
 def roc_auc(scores: Values, labels: ValueLabels, valid: ValueMask | None = None) -> AUC:
@@ -97,8 +111,12 @@ def auc_at_task_horizon(
     return roc_auc(max_score_until(scores, mask, horizon), labels, valid)
 
 
-def _cp_one(scores, mask, lengths, labels, band, valid):
-    first = conformal.first_flag(scores, mask, band)
+def _cp_one(scores, mask, lengths, labels, band, valid, *, strict, t_det_norm, after_end):
+    if after_end == "hold_last":  # the authors' "by final end": last score held to the longest rollout
+        longest = jnp.max(jnp.where(valid, lengths, 1))
+        scores = conformal.pad_with_last(scores, lengths)
+        mask = jnp.broadcast_to(jnp.arange(scores.shape[-1])[None, :] < longest, scores.shape)
+    first = conformal.first_flag(scores, mask, band, strict=strict)
     flagged = first >= 0
     pos = (labels == 1) & valid
     neg = (labels == 0) & valid
@@ -106,18 +124,22 @@ def _cp_one(scores, mask, lengths, labels, band, valid):
     tn = (~flagged & neg).sum()
     tpr = tp / jnp.maximum(pos.sum(), 1)
     tnr = tn / jnp.maximum(neg.sum(), 1)
-    rel = jnp.where(flagged, (first + 1) / jnp.maximum(lengths, 1), 1.0)
+    norm = jnp.max(jnp.where(valid, lengths, 1)) if t_det_norm == "longest" else jnp.maximum(lengths, 1)
+    rel = jnp.where(flagged, jnp.minimum((first + 1) / norm, 1.0), 1.0)
     t_det = jnp.where(pos, rel, 0.0).sum() / jnp.maximum(pos.sum(), 1)
     return {"tpr": tpr, "tnr": tnr, "fpr": 1.0 - tnr, "bal_acc": 0.5 * (tpr + tnr), "t_det": t_det}
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnames=("strict", "t_det_norm", "after_end"))
 def cp_metrics(
-    scores: Scores, mask: Mask, lengths: PerRollout, labels: PerRollout, bands: Bands, valid: RolloutMask | None = None
+    scores: Scores, mask: Mask, lengths: PerRollout, labels: PerRollout, bands: Bands, valid: RolloutMask | None = None,
+    *, strict: bool = True, t_det_norm: TDetNorm = "own", after_end: AfterEnd = "stop",
 ) -> dict[str, PerBand]:
-    """TPR / TNR / FPR / bal-acc / T-det under each row of ``bands`` (keys of results.CP_RATES)."""
+    """TPR / TNR / FPR / bal-acc / T-det under each row of ``bands`` (keys of results.CP_RATES).
+
+    Defaults are the paper's (module docstring); ``strict=False`` flags at s_t ≥ δ_t (the online
+    monitor's rule), ``t_det_norm``/``after_end`` give the authors' variants."""
     if valid is None:
         valid = jnp.ones(labels.shape, bool)
-    return jax.vmap(_cp_one, in_axes=(None, None, None, None, 0, None))(
-        scores, mask, lengths, labels, bands, valid
-    )
+    one = functools.partial(_cp_one, strict=strict, t_det_norm=t_det_norm, after_end=after_end)
+    return jax.vmap(one, in_axes=(None, None, None, None, 0, None))(scores, mask, lengths, labels, bands, valid)
