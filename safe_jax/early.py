@@ -80,10 +80,12 @@ def auc_at_calls(scores: Scores, mask: Mask, labels: PerRollout, calls: Calls,
     return jax.vmap(one)(jnp.asarray(calls, jnp.int32))
 
 
-def lead_calls(scores: Scores, mask: Mask, band: Band, event_call: PerRollout) -> Lead:
+def lead_calls(scores: Scores, mask: Mask, band: Band, event_call: PerRollout, *, strict: bool = True) -> Lead:
     """Per rollout, ``event_call − first flag`` in policy calls; NaN where there is no event
-    (``event_call < 0``) or no flag. Positive: the alarm came that many calls before the event."""
-    first = conformal.first_flag(jnp.asarray(scores, jnp.float32), jnp.asarray(mask, bool), jnp.asarray(band))
+    (``event_call < 0``) or no flag. Positive: the alarm came that many calls before the event.
+    ``strict``: a flag is s_t > δ_t (the paper's rule, :func:`safe_jax.metrics.cp_metrics`' default)."""
+    first = conformal.first_flag(jnp.asarray(scores, jnp.float32), jnp.asarray(mask, bool), jnp.asarray(band),
+                                 strict=strict)
     event = jnp.asarray(event_call, jnp.int32)
     return jnp.where((first >= 0) & (event >= 0), (event - first).astype(jnp.float32), jnp.nan)
 
@@ -110,18 +112,19 @@ def mean_by_mode(values: Lead, mode: PerRollout, num_modes: int) -> PerMode:
     return jnp.where(n > 0, s / jnp.maximum(n, 1.0), jnp.nan)
 
 
-@functools.partial(jax.jit, static_argnames=("num_modes",))
+@functools.partial(jax.jit, static_argnames=("num_modes", "strict"))
 def early_cp_metrics(scores: Scores, mask: Mask, bands: Bands, event_call: PerRollout, mode: PerRollout,
-                     num_modes: int, seconds_per_call: float) -> dict[str, Array]:
+                     num_modes: int, seconds_per_call: float, strict: bool = True) -> dict[str, Array]:
     """Under each row of ``bands`` (one per α): per rollout ``lead_calls`` / ``lead_s`` [a, n], and per
     mode ``flag_rate`` (TPR per failure mode; FPR for success) [a, m], ``lead_calls_mean`` and
     ``lead_s_mean`` [a, m] (over the flagged rollouts with an event), ``flagged_before_event`` [a, m]
-    (fraction of a mode's rollouts with an event whose first flag came at or before it)."""
+    (fraction of a mode's rollouts with an event whose first flag came at or before it). ``strict``
+    as in :func:`safe_jax.metrics.cp_metrics`, so these join its TPR/TNR columns under the same rule."""
     scores, mask = jnp.asarray(scores, jnp.float32), jnp.asarray(mask, bool)
 
     def one(band):
-        lead = lead_calls(scores, mask, band, event_call)
-        flagged = conformal.first_flag(scores, mask, band) >= 0
+        lead = lead_calls(scores, mask, band, event_call, strict=strict)
+        flagged = conformal.first_flag(scores, mask, band, strict=strict) >= 0
         has_event = jnp.asarray(event_call) >= 0
         return {
             "lead_calls": lead,

@@ -59,11 +59,15 @@ def test_auc_at_fixed_calls_leaves_out_rollouts_that_already_ended():
     assert np.isnan(got[2])
 
 
+def _early(bands, **kw):
+    out = early.early_cp_metrics(SCORES, MASK, bands, EVENT, MODE, num_modes=3, seconds_per_call=0.25, **kw)
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
 def test_lead_time_and_rates_per_mode_under_two_bands():
     bands = np.array([[0.5, 0.5, 0.5, 0.5], [0.95, 0.95, 0.95, 0.95]], np.float32)
-    out = {k: np.asarray(v) for k, v in early.early_cp_metrics(SCORES, MASK, bands, EVENT, MODE, num_modes=3,
-                                                               seconds_per_call=0.25).items()}
-    # band 0.5: first flags r0 1, r1 1, r2 never, r3 1 (0.5 >= 0.5: a tie flags)
+    out = _early(bands, strict=False)
+    # band 0.5, s_t >= δ_t: first flags r0 1, r1 1, r2 never, r3 1 (a tie flags)
     np.testing.assert_array_equal(out["lead_calls"][0], [2.0, -1.0, NAN, NAN])
     np.testing.assert_array_equal(out["lead_s"][0], [0.5, -0.25, NAN, NAN])
     np.testing.assert_array_equal(out["flag_rate"][0], [0.5, 1.0, 1.0])  # success mode: the FPR
@@ -73,6 +77,16 @@ def test_lead_time_and_rates_per_mode_under_two_bands():
     np.testing.assert_array_equal(out["flag_rate"][1], [0.0, 0.0, 0.0])
     assert np.isnan(out["lead_calls"][1]).all() and np.isnan(out["lead_calls_mean"][1]).all()
     np.testing.assert_array_equal(out["flagged_before_event"][1], [NAN, 0.0, 0.0])
+
+
+def test_the_default_flag_rule_is_cp_metrics_strict_one():
+    from safe_jax import metrics
+
+    band = np.full((1, 4), 0.5, np.float32)
+    out = _early(band)  # s_t > δ_t: r3's 0.5 ties the band and does not flag, so the success mode's FPR is 0
+    np.testing.assert_array_equal(out["flag_rate"][0], [0.0, 1.0, 1.0])
+    cp = metrics.cp_metrics(SCORES, MASK, LENGTHS, LABELS, band)
+    assert float(cp["fpr"][0]) == 0.0 and float(cp["tpr"][0]) == 1.0  # the same rule as the CP columns
 
 
 def test_rate_by_mode_ignores_rollouts_without_a_mode_and_reports_empty_modes_as_nan():
