@@ -1,10 +1,10 @@
 """Served episodes, live in Rerun: what ``safe-jax serve --rerun [ADDR] / --rerun-save FILE.rrd`` logs.
 
-The server calls :meth:`RerunLogger.log_call` once per answered policy call; it only copies the
-call's images and the reply's scalars and puts them on a bounded queue. One daemon thread turns
-them into Rerun log calls, so nothing Rerun does (encoding, a slow viewer, a full disk) runs on the
-inference path. A full queue drops the call (counted in :attr:`RerunLogger.dropped`) rather than
-block serving.
+The server calls :meth:`RerunLogger.log_observation` (a server observer, after the reply is sent)
+once per answered policy call; it only copies the call's images and the reply's scalars and puts
+them on a bounded queue. One daemon thread turns them into Rerun log calls, so nothing Rerun does
+(encoding, a slow viewer, a full disk) runs on the inference path. A full queue drops the call
+(counted in :attr:`RerunLogger.dropped`) rather than hold up the server's other observers.
 
 Layout: one recording for the server's lifetime; per connection and episode an entity subtree, on
 the ``call`` timeline (the policy call index within that episode, from 0)::
@@ -91,8 +91,10 @@ class RerunLogger:
 
     def __init__(self, *, addr: str | None = None, save: str | os.PathLike | None = None, max_queue: int = 256,
                  jpeg_quality: int | None = 85, overwrite: bool = False):
-        import rerun as rr
-
+        try:
+            import rerun as rr
+        except ImportError:
+            raise RerunLogError("logging to Rerun needs the rerun extra: pip install 'safe-jax[rerun]'") from None
         if addr is None and save is None:
             raise RerunLogError("give a viewer address (--rerun) or an .rrd file (--rerun-save)")
         if save is not None and Path(save).exists() and not overwrite:
@@ -133,7 +135,8 @@ class RerunLogger:
 
     def log_observation(self, connection_id: str | int, episode: str | int | None, obs: Mapping[str, Any],
                         reply: Mapping[str, Any], latency_s: float) -> bool:
-        """:meth:`log_call` with the images and prompt taken from the client's observation (the server's hook)."""
+        """:meth:`log_call` with the images and prompt taken from the client's observation: a server
+        observer (``MonitoredPolicyServer.add_observer``), which runs after the reply is sent."""
         prompt = obs.get("prompt")
         return self.log_call(connection_id, episode, images_of(obs), None if prompt is None else str(prompt), reply,
                              latency_s)
