@@ -58,13 +58,14 @@ import tyro
 
 from benchmarks import common
 
-Kind = Literal["pi0", "pi0_fast"]
+Kind = Literal["pi0", "pi05", "pi0_fast"]
+FLOW = ("pi0", "pi05")  # flow-matching kinds (π0.5 runs π0's sampler)
 Detector = Literal["mlp", "lstm"]
 
 NUM_FLOW_STEPS = 10  # the paper's π0 setting
 FAST_CAP_ACCELERATOR = 256  # the paper's π0-FAST decoding budget
 FAST_CAP_CPU_FULL = 8  # full π0-FAST on 2 CPU cores: ~50 s of prefix, then seconds per decode step
-PAPER_K10_PCT = {"pi0": 152.0, "pi0_fast": 221.0}  # 10 samples vs 1, the paper's footnote (RTX 3090)
+PAPER_K10_PCT = {"pi0": 152.0, "pi0_fast": 221.0}  # 10 samples vs 1, the paper's footnote (RTX 3090); no π0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,10 +133,13 @@ def make_model(kind: Kind, size: str, seed: int, param_dtype: str, compute_dtype
     from openpi_hooks import tiny
 
     if size == "tiny":
-        return tiny.make_tiny_pi0(seed) if kind == "pi0" else tiny.make_tiny_pi0_fast(seed)
+        return {"pi0": tiny.make_tiny_pi0, "pi05": tiny.make_tiny_pi05, "pi0_fast": tiny.make_tiny_pi0_fast}[kind](seed)
     from openpi.models import pi0_config, pi0_fast
 
-    cfg = pi0_config.Pi0Config() if kind == "pi0" else pi0_fast.Pi0FASTConfig()
+    # π0.5 as pi05_libero configures it (action horizon 10, state not in the prompt)
+    cfg = {"pi0": lambda: pi0_config.Pi0Config(),
+           "pi05": lambda: pi0_config.Pi0Config(pi05=True, action_horizon=10, discrete_state_input=False),
+           "pi0_fast": lambda: pi0_fast.Pi0FASTConfig()}[kind]()
     if compute_dtype is not None:
         cfg = dataclasses.replace(cfg, dtype=compute_dtype)
     abstract = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
@@ -208,8 +212,8 @@ def prefix_ops(hlo: str, prefix_len: int) -> dict:
 def _prefix_len(kind: Kind, prefill_fn, state, obs, cap: int) -> int:
     """Tokens in the prefix: the KV cache length after the prefix pass (π0-FAST pads it for the decode)."""
     cache = jax.eval_shape(prefill_fn, state, obs)
-    k_cache = cache[1] if kind == "pi0" else cache[0][1]  # π0: (k, v); π0-FAST: ((idx, k, v), last_logit)
-    return int(k_cache.shape[2]) - (0 if kind == "pi0" else cap)
+    k_cache = cache[1] if kind in FLOW else cache[0][1]  # π0: (k, v); π0-FAST: ((idx, k, v), last_logit)
+    return int(k_cache.shape[2]) - (0 if kind in FLOW else cap)
 
 
 def bench_model(kind: Kind, args: Args, progress=None) -> dict:
@@ -236,7 +240,7 @@ def bench_model(kind: Kind, args: Args, progress=None) -> dict:
     print(f"[{kind}/{args.size}] {_count(counts['total'])} params {counts['dtypes']}, compute {cfg.dtype}, "
           f"created in {create_s:.1f} s, {mem_after_create}", flush=True)
 
-    if kind == "pi0":
+    if kind in FLOW:
         sample_kwargs = {"num_steps": args.num_steps}
         cap = 0
     else:
@@ -265,7 +269,7 @@ def bench_model(kind: Kind, args: Args, progress=None) -> dict:
 
     def prefill(st, o):
         m = nnx.merge(graphdef, st)
-        if kind == "pi0":
+        if kind in FLOW:
             return pi0_features.prefill(m, o)
         return pi0_fast_features.prefill(m, o, int(cap))
 
@@ -389,7 +393,7 @@ def _k_summary(kind: Kind, ks: list[int], timings: dict, overhead: dict) -> dict
     """Figure 2: K samples vs one plain call, the paper's K = 10 figure beside, and where the time goes."""
     base = timings["plain"]["median_ms"]
     out = {"ks": ks, "temperature": 1.0, "samples_vs_plain_pct": {str(k): overhead[f"samples_k{k}"]["pct"] for k in ks},
-           "paper_k10_pct": PAPER_K10_PCT[kind]}
+           "paper_k10_pct": PAPER_K10_PCT.get(kind)}
     vmap = [n for n in timings if n.endswith("_vmap")]
     if vmap:
         out["vmap_baseline"] = {"variant": vmap[0], "vs_plain_pct": overhead[vmap[0]]["pct"]}
@@ -405,10 +409,10 @@ def _k_summary(kind: Kind, ks: list[int], timings: dict, overhead: dict) -> dict
 def _sanity(kind: str, plain_out, feat_out) -> dict:
     """Checks that the timed programs did the work: π0 actions finite; π0-FAST tokens not all zero
     (a decode loop loaded from the CPU persistent cache runs zero iterations) and how many ran."""
-    if kind == "pi0":
+    if kind in FLOW:
         a = np.asarray(plain_out, np.float32)
         if not np.all(np.isfinite(a)):
-            raise RuntimeError("π0 returned non-finite actions")
+            raise RuntimeError(f"{kind} returned non-finite actions")
         return {"actions_shape": list(a.shape)}
     tokens = np.asarray(plain_out)
     if not np.any(tokens != 0):
@@ -427,7 +431,7 @@ def _markdown(figs: dict) -> str:
     for kind, r in figs["models"].items():
         p = r["params"]
         sk = r["sample_kwargs"]
-        setting = (f"{sk['num_steps']} flow steps" if kind == "pi0" else
+        setting = (f"{sk['num_steps']} flow steps" if kind in FLOW else
                    f"greedy, decoding cap {sk['max_decoding_steps']} ({r['sanity']['decoded_tokens']} tokens decoded)")
         lines += [f"## {kind} — {r['config']}, {_count(p['total'])} params ({_count(p['siglip'])} SigLIP), "
                   f"{'/'.join(p['dtypes'])} params, {r.get('compute_dtype', '?')} compute; {setting}", "",
@@ -455,12 +459,13 @@ def _markdown(figs: dict) -> str:
 
 def _k_markdown(kind: str, r: dict) -> list[str]:
     ks = r["k_samples"]
+    paper_k10 = "no figure" if ks["paper_k10_pct"] is None else f"+{ks['paper_k10_pct']:.0f}%"
     lines = [f"Figure 2 — K action samples (temperature {ks['temperature']}) vs one plain call; the paper: "
-             f"K = 10 only, +{ks['paper_k10_pct']:.0f}% (RTX 3090, vmap + jit).", "",
+             f"K = 10 only, {paper_k10} (RTX 3090, vmap + jit).", "",
              "| K | samples ms | overhead vs plain | paper |", "|---|---|---|---|"]
     for k in ks["ks"]:
         t = r["timings"][f"samples_k{k}"]["median_ms"]
-        paper = f"+{ks['paper_k10_pct']:.0f}%" if k == 10 else "—"
+        paper = paper_k10 if k == 10 else "—"
         lines.append(f"| {k} | {t:.2f} | {ks['samples_vs_plain_pct'][str(k)]:+.0f}% | {paper} |")
     lines.append("")
     if "vmap_baseline" in ks:
