@@ -178,7 +178,7 @@ def record_demos(spec: DemoSetSpec, out, *, on_episode=None, should_stop=lambda:
     episode is written atomically when it ends). Returns :func:`summarize` of ``spec``."""
     tasks = suites.suite_tasks(spec.suite)
     writer = RolloutWriter(out)
-    max_steps = spec.max_steps or suites.SUITE_MAX_STEPS[spec.suite]
+    max_steps = suites.max_steps(spec.suite, spec.max_steps or None)
     protocol = DemoProtocol(max_steps=max_steps, record_every=spec.record_every, cameras=spec.cameras)
     config = ExpertConfig(noise_std=spec.noise_std)
     done = writer.done_keys()
