@@ -104,6 +104,7 @@ class RerunLogger:
         sinks = ([rr.FileSink(str(save))] if save is not None else []) + ([rr.GrpcSink(addr)] if addr else [])
         self.rec.set_sinks(*sinks)
         self.jpeg_quality = jpeg_quality
+        self.accepted = 0  # calls queued (log_call returned True)
         self.dropped = 0
         self.failed = 0
         self._episodes: dict[tuple[str, str], _Episode] = {}
@@ -131,6 +132,7 @@ class RerunLogger:
         except queue.Full:
             self.dropped += 1
             return False
+        self.accepted += 1
         return True
 
     def log_observation(self, connection_id: str | int, episode: str | int | None, obs: Mapping[str, Any],

@@ -4,6 +4,7 @@ policy saw, the prompt and the latency; logging never blocks the caller."""
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 
 import numpy as np
@@ -12,6 +13,8 @@ import pytest
 pytest.importorskip("rerun")
 pytest.importorskip("openpi")
 
+import jax.numpy as jnp  # noqa: E402
+
 from openpi_hooks import rerun_log, tiny  # noqa: E402
 from openpi_hooks.policy import MonitoredPolicy  # noqa: E402
 from safe_jax import monitor as monitor_lib  # noqa: E402
@@ -19,6 +22,14 @@ from safe_jax import wire  # noqa: E402
 from safe_jax.rerun_view import read_columns  # noqa: E402
 
 FEATURE = "pi0/pre_velocity:hori=mean,diff=last"
+FLAG_AT = 2
+
+
+def _planted_monitor():
+    """A random detector under a band that no score reaches before call FLAG_AT and every score after."""
+    mon = monitor_lib.Monitor.random(FEATURE, 64, kind="mlp", seed=1, band_len=8, hidden=16)
+    band = np.where(np.arange(8) < FLAG_AT, 1e30, -1e30).astype(np.float32)
+    return dataclasses.replace(mon, params={**mon.params, "band": jnp.asarray(band)})
 
 
 def _base(conn, episode):
@@ -30,8 +41,8 @@ def _values(cols, path, column="Scalars:scalars"):
 
 
 def test_logged_episode_equals_the_monitored_policys_replies(tmp_path):
-    """Two episodes of a tiny π0 with a random detector whose band is low enough to flag mid-episode."""
-    mon = monitor_lib.Monitor.random(FEATURE, 64, kind="mlp", seed=1, band_len=8, hidden=16)
+    """Two episodes of a tiny π0 with a random detector under a planted band (flags from call FLAG_AT)."""
+    mon = _planted_monitor()
     policy = MonitoredPolicy(tiny.make_tiny_libero_policy("pi0", seed=0), monitor=mon)
     out = tmp_path / "live.rrd"
     replies, obs_seen = {}, {}
@@ -44,7 +55,6 @@ def test_logged_episode_equals_the_monitored_policys_replies(tmp_path):
                 replies.setdefault(ep, []).append(reply)
                 obs_seen.setdefault(ep, []).append(obs)
     cols = read_columns(out)
-    flags_seen = 0
     for ep, rs in replies.items():
         base = _base(7, ep)
         score = np.array([float(r[wire.SCORE]) for r in rs], np.float32)
@@ -54,15 +64,14 @@ def test_logged_episode_equals_the_monitored_policys_replies(tmp_path):
         np.testing.assert_array_equal(np.float32(_values(cols, f"{base}/safe/threshold")), thr)
         np.testing.assert_allclose(_values(cols, f"{base}/latency_ms"), np.arange(1, 7), rtol=1e-9)
         flags = [bool(r[wire.FLAG]) for r in rs]
+        assert flags == [t >= FLAG_AT for t in range(len(rs))]  # the planted band
         assert cols.get(f"{base}/safe/flag", {}).get("call", []) == ([flags.index(True)] if any(flags) else [])
         assert flags == list(score >= thr)  # the reply's flag is the band compare, so the event is at the first one
-        flags_seen += any(flags)
         for cam in ("observation/image", "observation/wrist_image"):
             bufs = cols[f"{base}/camera/{cam}"]["Image:buffer"]
             for t, buf in enumerate(bufs):
                 np.testing.assert_array_equal(np.asarray(buf[0], np.uint8).reshape(224, 224, 3), obs_seen[ep][t][cam])
         assert _values(cols, f"{base}/prompt", "TextLog:text") == [f"task {ep}"]  # logged once: it never changed
-    assert flags_seen >= 1
 
 
 def test_a_stuck_sink_never_blocks_the_caller_and_drops_are_counted(tmp_path, monkeypatch):

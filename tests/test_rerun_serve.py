@@ -1,0 +1,90 @@
+"""Served episodes in Rerun: through the websocket server and an unmodified openpi_client, the logger
+(a server observer) writes an .rrd whose scores, thresholds, first flag and latency equal the replies."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rerun")
+pytest.importorskip("openpi")
+
+import jax.numpy as jnp  # noqa: E402
+
+pytest.importorskip("openpi_client")
+
+from openpi_client import websocket_client_policy  # noqa: E402
+
+from openpi_hooks import rerun_log, tiny  # noqa: E402
+from openpi_hooks.policy import MonitoredPolicy  # noqa: E402
+from openpi_hooks.server import MonitoredPolicyServer, serve_in_thread  # noqa: E402
+from safe_jax import monitor as monitor_lib  # noqa: E402
+from safe_jax import wire  # noqa: E402
+from safe_jax.rerun_view import read_columns  # noqa: E402
+
+FEATURE = "pi0/pre_velocity:hori=mean,diff=last"
+FLAG_AT = 2
+
+
+def _planted_monitor():
+    """A random detector under a band that no score reaches before call FLAG_AT and every score after."""
+    mon = monitor_lib.Monitor.random(FEATURE, 64, kind="mlp", seed=1, band_len=8, hidden=16)
+    band = np.where(np.arange(8) < FLAG_AT, 1e30, -1e30).astype(np.float32)
+    return dataclasses.replace(mon, params={**mon.params, "band": jnp.asarray(band)})
+CALLS = 5
+
+
+def _scalars(cols, path):
+    return np.array([v[0] for v in cols[path]["Scalars:scalars"]])
+
+
+def test_served_episodes_logged_to_rrd_equal_the_client_replies(tmp_path):
+    mon = _planted_monitor()
+    policy = MonitoredPolicy(tiny.make_tiny_libero_policy("pi0", seed=0), monitor=mon)
+    out = tmp_path / "live.rrd"
+    log = rerun_log.RerunLogger(save=out, jpeg_quality=None)
+    srv = MonitoredPolicyServer(policy, host="127.0.0.1", port=0, observers=[log.log_observation])
+    serve_in_thread(srv)
+    replies, sent = [], []
+    try:
+        client = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=srv.port)
+        for ep in ("a", "b"):  # explicit boundaries: two monitor episodes on one connection
+            for t in range(CALLS):
+                obs = {**tiny.libero_example(seed=t, prompt=f"task {ep}"), wire.EPISODE_ID: ep}
+                replies.append(client.infer(obs))
+                sent.append(obs)
+        # observers run after each reply is sent, on their own thread: wait until the last one has queued
+        deadline = time.monotonic() + 30
+        while log.accepted + log.dropped < len(replies) and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        srv.shutdown()
+        log.close()  # drains the queue, flushes the file
+    cols = read_columns(out)
+    episodes = sorted({int(r[wire.EPISODE]) for r in replies})
+    assert len(episodes) == 2 and log.dropped == 0 and log.failed == 0
+    logged = 0
+    for e in episodes:
+        rs = [r for r in replies if int(r[wire.EPISODE]) == e]
+        obs = [o for o, r in zip(sent, replies, strict=True) if int(r[wire.EPISODE]) == e]
+        base = f"/conn/0/episode/{e}"
+        assert cols[f"{base}/safe/score"]["call"] == list(range(len(rs)))
+        np.testing.assert_array_equal(np.float32(_scalars(cols, f"{base}/safe/score")),
+                                      np.float32([r[wire.SCORE] for r in rs]))
+        np.testing.assert_array_equal(np.float32(_scalars(cols, f"{base}/safe/threshold")),
+                                      np.float32([r[wire.THRESHOLD] for r in rs]))
+        np.testing.assert_allclose(_scalars(cols, f"{base}/latency_ms"),
+                                   [r["server_timing"]["infer_ms"] for r in rs], rtol=1e-12)
+        flags = [bool(r[wire.FLAG]) for r in rs]
+        assert flags == [t >= FLAG_AT for t in range(len(rs))]  # the planted band
+        assert cols.get(f"{base}/safe/flag", {}).get("call", []) == ([flags.index(True)] if any(flags) else [])
+        bufs = cols[f"{base}/camera/observation/wrist_image"]["Image:buffer"]
+        for o, buf in zip(obs, bufs, strict=True):  # the images the policy saw, as the client sent them
+            np.testing.assert_array_equal(np.asarray(buf[0], np.uint8).reshape(224, 224, 3),
+                                          o["observation/wrist_image"])
+        assert [v[0] for v in cols[f"{base}/prompt"]["TextLog:text"]] == [obs[0]["prompt"]]
+        logged += len(rs)
+    assert logged == len(replies) == log.accepted
