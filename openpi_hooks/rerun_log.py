@@ -61,6 +61,16 @@ def images_of(obs: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]
     return out
 
 
+def attach(server, *, addr: str | None = None, save: str | os.PathLike | None = None) -> RerunLogger | None:
+    """A logger for ``server`` (a ``MonitoredPolicyServer``) registered as its observer, or None when
+    neither a viewer address nor a file is given. The caller closes it when serving ends."""
+    if addr is None and save is None:
+        return None
+    log = RerunLogger(addr=addr, save=save)
+    server.add_observer(log.log_observation)
+    return log
+
+
 @dataclasses.dataclass
 class _Call:
     connection: str

@@ -45,8 +45,10 @@ def test_served_episodes_logged_to_rrd_equal_the_client_replies(tmp_path):
     mon = _planted_monitor()
     policy = MonitoredPolicy(tiny.make_tiny_libero_policy("pi0", seed=0), monitor=mon)
     out = tmp_path / "live.rrd"
-    log = rerun_log.RerunLogger(save=out, jpeg_quality=None)
-    srv = MonitoredPolicyServer(policy, host="127.0.0.1", port=0, observers=[log.log_observation])
+    srv = MonitoredPolicyServer(policy, host="127.0.0.1", port=0)
+    assert rerun_log.attach(srv) is None  # neither --rerun nor --rerun-save: no logger
+    log = rerun_log.attach(srv, save=out)  # what `safe-jax serve --rerun-save` does
+    log.jpeg_quality = None  # raw frames, to compare bit for bit
     serve_in_thread(srv)
     replies, sent = [], []
     try:
