@@ -82,3 +82,23 @@ def test_served_pi05_libero_episodes_through_the_stock_client():
         np.testing.assert_array_equal([bool(r["safe/flag"]) for r in replies], offline["flag"])
     assert episodes[0][0]["safe/episode_start"] == "first call"
     assert episodes[1][0]["safe/episode_start"].startswith("idle ")  # same task: the env reset's gap alone
+
+
+@pytest.mark.slow
+def test_collect_with_an_in_process_tiny_pi05_uses_its_protocol(tmp_path):
+    """safe-jax collect's in-process tiny:pi05 on libero_10: π0.5's LIBERO protocol is pi05_libero's
+    action horizon (10) executed 5 steps per call (openpi's example, as for π0), features pi05/..."""
+    from libero_runner.collect import CollectArgs, collect
+    from libero_runner.policies import PolicySpec
+    from safe_jax import store
+
+    args = CollectArgs(out=tmp_path, suite="libero_10", policy=PolicySpec(url="tiny:pi05"), tasks="0",
+                       episodes="0", quiet=True, max_steps=10)
+    s = collect(args)
+    assert (s.written, s.errors) == (1, 0)
+    (rec,) = store.read_manifest(tmp_path)
+    assert rec["error"] is None and FEATURE in rec["features"]
+    batch = store.load_rollouts(tmp_path, FEATURE, extras=["actions"])
+    assert batch.env_steps[0].tolist() == [10, 15]  # after the 10 wait steps, then every 5
+    assert batch.extras["actions"].shape[-2:] == (10, 7)
+    assert np.isfinite(batch.features).all() and batch.features.std() > 0
