@@ -17,6 +17,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 ModelKind = Literal["mlp", "lstm"]
+InitRule = Literal["torch", "flax"]
+INIT_RULES: tuple[str, ...] = ("torch", "flax")
 
 # Shapes (jaxtyping; b rollouts, t steps, d feature dim, h LSTM width; "*b" any leading batch
 # axes). Named rather than inline: ruff reads a string inside an annotation as a forward reference (F722).
@@ -100,6 +102,65 @@ class SafeLSTM(nnx.Module):
         gates_in = jnp.moveaxis(self.input_proj(x), -2, 0)  # [T, ..., 4H]
         _, s = jax.lax.scan(self._cell, self.init_carry(x.shape[:-2]), gates_in)
         return jnp.moveaxis(s, 0, -1)
+
+
+def param_name(path) -> str:
+    """A params leaf's own name ("kernel" / "bias"): the last path entry that is not nnx's
+    ``.value`` (on an ``nnx.State`` every leaf's last entry is ``value``)."""
+    for entry in reversed(path):
+        name = str(getattr(entry, "key", getattr(entry, "name", entry)))
+        if name != "value":
+            return name
+    return ""
+
+
+def module_name(path) -> str:
+    """The module a params leaf belongs to (``input_proj``, ``recurrent``, ``hidden_layer``, ``out``)."""
+    return str(getattr(path[0], "key", getattr(path[0], "name", path[0])))
+
+
+def _torch_bound(config: DetectorConfig, module: str, kernel_shape: tuple[int, ...]) -> float:
+    # PyTorch's defaults: nn.Linear draws weight and bias from U(±1/√fan_in); nn.LSTM draws every
+    # weight and bias from U(±1/√hidden), its input weights included (fan is the hidden width).
+    if config.kind == "lstm" and module in ("input_proj", "recurrent"):
+        return 1.0 / float(config.hidden) ** 0.5
+    return 1.0 / float(kernel_shape[0]) ** 0.5
+
+
+def init_params(config: DetectorConfig, key: jax.Array, init: InitRule = "torch") -> nnx.State:
+    """Fresh params; pure in ``key`` (vmappable).
+
+    ``"torch"`` (default) is the authors' initialisation, PyTorch's defaults (``_torch_bound``).
+    PyTorch's LSTM has two gate-bias vectors b_ih + b_hh; ours is one fused vector, drawn as the sum
+    of two U(±1/√H) draws (the same distribution), and :mod:`safe_jax.training` doubles its Adam
+    step (both of PyTorch's vectors receive the same gradient and the same Adam update, so their sum
+    moves twice as far). ``"flax"`` is Flax's default (lecun_normal kernels, zero biases), this
+    project's pre-#14 initialisation, which makes the LSTM's weights 1.7-3.5x larger."""
+    if init not in INIT_RULES:
+        raise ValueError(f"unknown init rule {init!r}; expected one of {list(INIT_RULES)}")
+    _, params = nnx.split(build(config, nnx.Rngs(key)))
+    if init == "flax":
+        return params
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(params)
+    kernels = {module_name(p): leaf.shape for p, leaf in leaves if param_name(p) == "kernel"}
+    new = []
+    for i, (path, leaf) in enumerate(leaves):
+        module = module_name(path)
+        bound = _torch_bound(config, module, kernels[module])
+        k = jax.random.fold_in(key, 1000 + i)
+        draw = jax.random.uniform(k, leaf.shape, leaf.dtype, -bound, bound)
+        if config.kind == "lstm" and module == "input_proj" and param_name(path) == "bias":
+            draw = draw + jax.random.uniform(jax.random.fold_in(k, 1), leaf.shape, leaf.dtype, -bound, bound)
+        new.append(draw)
+    return jax.tree_util.tree_unflatten(treedef, new)
+
+
+def bias_step_scale(config: DetectorConfig, params: nnx.State, init: InitRule = "torch") -> nnx.State:
+    """Per-leaf multiplier of the optimiser's step: 2 on the LSTM's fused gate bias under ``"torch"``
+    (it stands for PyTorch's two bias vectors, see :func:`init_params`), 1 elsewhere."""
+    two = config.kind == "lstm" and init == "torch"
+    return jax.tree_util.tree_map_with_path(
+        lambda p, leaf: 2.0 if (two and module_name(p) == "input_proj" and param_name(p) == "bias") else 1.0, params)
 
 
 def build(config: DetectorConfig, rngs: nnx.Rngs) -> SafeMLP | SafeLSTM:

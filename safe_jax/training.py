@@ -2,7 +2,10 @@
 
 * losses: SAFE-MLP's L1 push (failures towards s_t = t, successes towards 0) and SAFE-LSTM's
   per-step BCE, each averaged over a rollout's valid steps, weighted by inverse class
-  frequency w_c = 1/freq_c with freq_c = (n_c + 1) / N, plus λ·Σ‖W‖² over non-bias weights.
+  frequency w_c = 1/freq_c with freq_c = (n_c + 1) / N, plus λ·Σ‖W‖² over weight matrices
+  (leaves named ``kernel``; biases are not penalised, as in the paper and the authors' code);
+* initialisation: PyTorch's defaults by default (``TrainConfig.init``, see
+  :func:`safe_jax.detectors.init_params`), Flax's as an option;
 * one run = one ``lax.scan`` over epochs (inner scan over minibatches of 512 rollouts);
 * a grid (lr × λ × seed) = ``jax.vmap`` of that run: one compiled program for all configs.
 """
@@ -46,9 +49,13 @@ class TrainConfig:
     b1: float = 0.9
     b2: float = 0.999
     eps: float = 1e-8
+    init: det_lib.InitRule = "torch"
+    """'torch': the authors' (PyTorch-default) initialisation; 'flax': Flax's default (pre-#14)"""
 
     def __post_init__(self):
         checks.train_config(self)  # epochs / batch >= 1, Adam's betas in [0, 1), eps > 0
+        if self.init not in det_lib.INIT_RULES:
+            raise checks.ConfigError(f"--init must be one of {', '.join(det_lib.INIT_RULES)}, got {self.init!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,13 +94,11 @@ def class_weights(labels: Labels, valid: RowValid) -> PerRollout:
 
 
 def l2_penalty(params: nnx.State) -> Scalar:
-    """Σ‖W‖² over weight matrices only (every leaf not named 'bias')."""
+    """Σ‖W‖² over weight matrices only: the leaves whose own name is ``kernel`` (on an nnx State
+    the last path entry is ``value`` for every leaf, so the name is looked up above it)."""
     total = jnp.zeros((), jnp.float32)
     for path, leaf in jax.tree_util.tree_leaves_with_path(params):
-        if leaf is None:
-            continue
-        name = str(getattr(path[-1], "key", getattr(path[-1], "name", path[-1])))
-        if "bias" in name:
+        if leaf is None or det_lib.param_name(path) != "kernel":
             continue
         total = total + jnp.sum(jnp.square(leaf))
     return total
@@ -127,6 +132,16 @@ def _batching(n: int, batch_size: int) -> tuple[int, int]:
     return bs, math.ceil(n / bs)
 
 
+def _scale_by_tree(scales) -> optax.GradientTransformation:
+    """Multiply each update leaf by a fixed number (stateless)."""
+
+    def update(updates, state, params=None):
+        del params
+        return jax.tree_util.tree_map(lambda u, c: u * c, updates, scales), state
+
+    return optax.GradientTransformation(lambda _: optax.EmptyState(), update)
+
+
 def make_train_fn(det_cfg: det_lib.DetectorConfig, train_cfg: TrainConfig, n_rollouts: int, epochs: int):
     """A pure function ``(params, opt_state, key, lr, l2, x, mask, labels) -> (params, opt_state,
     key, losses[epochs])`` running ``epochs`` epochs as one ``lax.scan``; vmappable over the
@@ -136,10 +151,15 @@ def make_train_fn(det_cfg: det_lib.DetectorConfig, train_cfg: TrainConfig, n_rol
     bs, n_batches = _batching(n_rollouts, train_cfg.batch_size)
     n_pad = bs * n_batches
 
+    step_scale = det_lib.bias_step_scale(
+        det_cfg, nnx.split(nnx.eval_shape(lambda: det_lib.build(det_cfg, nnx.Rngs(0))))[1], train_cfg.init)
+
     def optimizer(lr):
-        # Adam with a (possibly traced, per-config) learning rate.
+        # Adam with a (possibly traced, per-config) learning rate; the per-leaf step scale stands
+        # for PyTorch's second LSTM bias vector (detectors.init_params).
         return optax.chain(
-            optax.scale_by_adam(b1=train_cfg.b1, b2=train_cfg.b2, eps=train_cfg.eps), optax.scale(-lr)
+            optax.scale_by_adam(b1=train_cfg.b1, b2=train_cfg.b2, eps=train_cfg.eps), _scale_by_tree(step_scale),
+            optax.scale(-lr),
         )
 
     def run(params, opt_state, key, lr, l2, x, mask, labels):
@@ -178,7 +198,7 @@ def _compiled(det_cfg: det_lib.DetectorConfig, train_cfg: TrainConfig, n: int, p
     def init(seeds, lrs):
         def one(seed, lr):
             key = jax.random.key(seed)
-            _, params = nnx.split(det_lib.build(det_cfg, nnx.Rngs(jax.random.fold_in(key, 0))))
+            params = det_lib.init_params(det_cfg, jax.random.fold_in(key, 0), train_cfg.init)
             return params, optimizer(lr).init(params), jax.random.fold_in(key, 1)
 
         return jax.vmap(one)(seeds, lrs)
