@@ -100,7 +100,7 @@ META_FEATURE_DIMS = _declare("safe/feature_dims", "metadata", "dict[str, int]", 
 META_ON_MONITOR_ERROR = _declare("safe/on_monitor_error", "metadata", "'flag' or 'ignore'", "what safe/flag says "
                                  "when the detector cannot run")
 META_NUM_SAMPLES = _declare("safe/num_samples", "metadata", "int", "K of safe/samples/actions (0: none)")
-META_MODEL = _declare("safe/model", "metadata", "str", "the model kind: 'pi0' or 'pi0_fast'")
+META_MODEL = _declare("safe/model", "metadata", "str", "the model kind: 'pi0', 'pi05' or 'pi0_fast'")
 
 REQUEST_KEYS = tuple(k.key for k in KEYS if k.direction == "request")
 

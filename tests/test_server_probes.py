@@ -271,3 +271,17 @@ def test_cli_refuses_a_pi0_detector_on_a_pi05_policy_in_one_line(tmp_path, capsy
     assert code == 1 and len(lines) == 1 and "Traceback" not in err, err
     assert lines[0].startswith("safe-jax serve: error: detector does not fit this policy")
     assert "pi05" in lines[0] and "pi0/pre_velocity" in lines[0]
+
+
+def test_browser_origin_is_refused_and_an_open_bind_warns(server, policy, canary, caplog):
+    with pytest.raises(websockets.exceptions.InvalidStatus) as e:
+        websockets.sync.client.connect(f"ws://127.0.0.1:{server.port}", origin="http://evil.example",
+                                       additional_headers={"Authorization": f"Api-Key {KEY}"}, open_timeout=30)
+    assert e.value.response.status_code == 403
+    canary.check()
+    with caplog.at_level("WARNING", logger="openpi_hooks.server"):
+        MonitoredPolicyServer(policy, host="0.0.0.0", port=0)  # constructed, never bound
+        MonitoredPolicyServer(policy, host="0.0.0.0", port=0, api_key="k")
+        MonitoredPolicyServer(policy, host="127.0.0.1", port=0)
+    warned = [r.getMessage() for r in caplog.records if "without an API key" in r.getMessage()]
+    assert len(warned) == 1 and "0.0.0.0" in warned[0]
