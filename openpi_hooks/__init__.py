@@ -1,4 +1,4 @@
-"""openpi integration of safe-jax: last-layer features from π0 / π0-FAST and a monitored policy server.
+"""openpi integration of safe-jax: last-layer features from π0 / π0.5 / π0-FAST and a monitored policy server.
 
 Modules (import what you need; each pulls in openpi):
 
@@ -8,7 +8,10 @@ Modules (import what you need; each pulls in openpi):
 - ``openpi_hooks.features``: ``FeatureSet``, ``aggregate``, ``sample_k`` (on-device aggregation, K samples)
 - ``openpi_hooks.policy.MonitoredPolicy(policy, *, monitor=None, features=None, on_monitor_error="flag",
   num_samples=0, ...)`` with ``.infer(obs, *, session=None)``
-- ``openpi_hooks.server.MonitoredPolicyServer`` / ``serve_in_thread``; ``openpi_hooks.serve.main(argv)`` (CLI)
+- ``openpi_hooks.server.MonitoredPolicyServer`` / ``serve_in_thread``; ``openpi_hooks.serve.main(argv)`` (CLI);
+  ``openpi_hooks.self_check`` (what ``serve`` verifies before it listens)
+- ``openpi_hooks.client.MonitoredClientPolicy``: openpi's client whose ``reset()`` starts a monitor episode
+  (needs only ``openpi_client``, no openpi)
 - ``openpi_hooks.tiny``: random-weight tiny models of the real classes, tokenizers, LIBERO policies (tests,
   ``policy:tiny``)
 - ``openpi_hooks.siglip_variant.SiglipVariantPi0`` (π0 with a small SigLIP) and
