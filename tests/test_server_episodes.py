@@ -180,3 +180,17 @@ def test_observers_see_every_answered_call_off_the_inference_path(server):
         server._observers.remove(observer)
     assert [s[2] for s in seen] == [0, 1, 2] and len({s[0] for s in seen}) == 1
     assert all(s[3] == "observed" and s[4] for s in seen)
+
+
+def test_the_client_helper_imports_without_openpi_or_jax():
+    import subprocess
+    import sys
+
+    # openpi_client itself needs numpy (msgpack-numpy); the helper adds nothing heavier than it
+    code = ("import sys\n"
+            "for m in ('openpi', 'jax', 'flax', 'openpi_hooks.policy'): sys.modules[m] = None\n"
+            "from openpi_hooks.client import MonitoredClientPolicy\n"
+            "print(MonitoredClientPolicy.__mro__[1].__name__)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "WebsocketClientPolicy"
