@@ -143,6 +143,8 @@ def test_libero_example_loop_shape_with_the_stock_client(server, monitor):
         np.testing.assert_array_equal([bool(r["safe/flag"]) for r in replies], offline["flag"])
         np.testing.assert_allclose([r["safe/score"] for r in replies], offline["score"], rtol=1e-5, atol=1e-6)
         flags_by_episode.append(offline["flag"])
+        print(f"episode {i} ({start or 'continues'}): steps {[int(r['safe/step']) for r in replies]}, "
+              f"flags {[int(bool(r['safe/flag'])) for r in replies]}")
     # the planted detector flags somewhere and not everywhere (else the comparison shows nothing)
     all_flags = np.concatenate(flags_by_episode)
     assert all_flags.any() and not all_flags.all()
