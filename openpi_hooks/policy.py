@@ -119,6 +119,9 @@ class MonitoredPolicy(_policy.BasePolicy):
         self._policy = policy
         model = policy._model
         self.kind = hook_features.model_kind(model)
+        from openpi_hooks import self_check  # (it imports this module)
+
+        self_check.check_sampler(model)  # an overridden sample_actions would be silently bypassed
         self._sample_kwargs = _with_signature_defaults(model, self.kind, dict(policy._sample_kwargs))
         self._rng = policy._rng
         self._base_rng = policy._rng  # reseed() derives every episode's stream from it

@@ -190,6 +190,11 @@ def test_a_subclass_overriding_sample_actions_is_refused():
 
     with pytest.raises(self_check.SelfCheckError, match="Mine overrides sample_actions"):
         self_check.check_sampler(object.__new__(Mine))
+    # the monitored policy refuses it too (in-process collection included), before any compile
+    fake = type("FakePolicy", (), {"_model": object.__new__(Mine), "_input_transform": None, "_output_transform": None,
+                                   "_sample_kwargs": {}, "_rng": None, "metadata": {}})()
+    with pytest.raises(self_check.SelfCheckError, match="overrides sample_actions"):
+        MonitoredPolicy(fake)
     Mine.safe_jax_hook_compatible = True  # declared equivalent: accepted (the actions check still runs)
     self_check.check_sampler(object.__new__(Mine))
     self_check.check_sampler(object.__new__(tiny.TinyPi0FAST))
