@@ -1,10 +1,14 @@
 """The paper's protocol for SAFE, end to end, on one rollout store:
 
-for each seed (= one seen/unseen task split):
-  train every (lr, λ) config of the grid at once on *train*, pick the config with the best
-  eval-seen ROC-AUC (never eval-unseen), calibrate functional CP on eval-seen *successes*,
-  then report ROC-AUC on eval-seen and eval-unseen and TPR/TNR/bal-acc/T-det for every α.
-Across seeds: mean ± std.
+for each seed (= one seen/unseen task split, ``splits.task_split``'s paper rule by default) and
+each searched feature (one aggregation; a preset searches several):
+  train every (lr, λ) config of the grid at once on *train* (one vmapped program per feature
+  shape) and score it on eval-seen (ROC-AUC at T_task);
+select one configuration (feature, lr, λ, init) by eval-seen ROC-AUC *averaged over the seeds*,
+as the authors do (``select="per_seed"``: the best per seed), never by eval-unseen; then, per seed,
+calibrate functional CP on eval-seen *successes* and report ROC-AUC on eval-seen and eval-unseen
+and TPR/TNR/bal-acc/T-det for every α, plus the empirical coverage (1 − FPR on successes) at the
+operating α under both CP quantile rules. Across seeds: mean ± std.
 
 ``run_protocol`` returns a :class:`ProtocolResult`: one :class:`safe_jax.results.MethodResult`
 per model (the same row type the baselines produce) plus each seed's arrays for the plots.
@@ -15,14 +19,14 @@ from __future__ import annotations
 from collections.abc import Mapping
 import dataclasses
 import functools
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
 from jaxtyping import Float, Int
 import numpy as np
 
-from safe_jax import checks, conformal, metrics, splits, training
+from safe_jax import checks, conformal, metrics, presets, splits, training
 from safe_jax import detectors as det_lib
 from safe_jax.detectors import ModelKind
 from safe_jax.results import CPMetrics, GridPoint, MethodResult, SeedResult
@@ -65,9 +69,30 @@ class ProtocolConfig:
     alphas: tuple[float, ...] = DEFAULT_ALPHAS
     alpha: float = 0.15  # the operating point reported in tables (paper App. C); calibrated even if not in alphas
     cp_seed: int = 0
+    split_rule: splits.SplitRule = "paper"
+    """'paper': the authors' task split (unseen {0,3,5}/{5,7,8}/{6,8,9} on 10 tasks); 'rng_choice': pre-#14"""
+    select: Literal["mean", "per_seed"] = "mean"
+    """'mean': one configuration by eval-seen ROC-AUC averaged over the seeds (the authors'); 'per_seed'"""
+    cp_quantile: conformal.QuantileRule = "authors"
+    """the band the CP columns use: 'authors' (interpolated quantile) or 'conservative' (finite-sample)"""
+    t_det_norm: metrics.TDetNorm = "own"
+    """T-det's normaliser: 'own' rollout length, or 'longest' rollout (the authors' code)"""
+    after_end: metrics.AfterEnd = "stop"
+    """'stop': test only steps that ran; 'hold_last': the authors' 'by final end' rule"""
+    preset: str | None = None
+    """search a paper preset's space (features x lr x λ) instead of --lrs/--l2s on one feature"""
 
     def __post_init__(self):
         checks.protocol(self)  # its own fields; grid and train check themselves
+        choices = {"split_rule": splits.SPLIT_RULES, "select": ("mean", "per_seed"),
+                   "cp_quantile": conformal.QUANTILE_RULES, "t_det_norm": ("own", "longest"),
+                   "after_end": ("stop", "hold_last")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise checks.ConfigError(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}, "
+                                         f"got {getattr(self, name)!r}")
+        if self.preset is not None and self.preset not in presets.PRESETS:
+            raise checks.ConfigError(f"--preset must be one of {', '.join(presets.PRESETS)}, got {self.preset!r}")
 
 
 def train_config_for(pcfg: ProtocolConfig, kind: ModelKind) -> training.TrainConfig:
@@ -80,10 +105,21 @@ def train_config_for(pcfg: ProtocolConfig, kind: ModelKind) -> training.TrainCon
 class FitResult:
     config: det_lib.DetectorConfig
     params: Any  # the selected config's nnx.State
-    chosen: dict  # lr / l2 / seed
+    chosen: dict  # lr / l2 / seed (and feature, when several were searched)
     grid_auc_seen: GridAUCs
     losses: GridLosses
     grid: training.Grid
+
+
+@dataclasses.dataclass(frozen=True)
+class GridFit:
+    """One (feature, split) of the search: every grid config trained, and its eval-seen AUC."""
+
+    feature: str
+    config: det_lib.DetectorConfig
+    trained: training.TrainResult
+    auc_seen: GridAUCs  # -inf where the config diverged (it can never be selected)
+    auc_raw: GridAUCs
 
 
 def _horizon(batch: RolloutBatch) -> PerRollout:
@@ -102,25 +138,26 @@ def detector_scores(config: det_lib.DetectorConfig, params: Any, batch: RolloutB
     return np.asarray(_scorer(config)(params, jnp.asarray(batch.features[rows]), jnp.asarray(batch.mask[rows])))
 
 
-def fit_and_select(
+def fit_grid(
     batch: RolloutBatch,
     split: splits.Split,
     kind: ModelKind,
     pcfg: ProtocolConfig,
+    grid: SafeGrid | None = None,
     *,
     labels_override: PerRollout | None = None,
     progress: bool = True,
-) -> FitResult:
-    """Train the grid on ``split.train``; select by eval-seen ROC-AUC at the task horizon."""
+) -> GridFit:
+    """Train ``grid`` (default ``pcfg.grid``) on ``split.train`` as one vmapped program; score it on eval-seen."""
     tr = batch.subset(split.train)
     labels = tr.labels if labels_override is None else np.asarray(labels_override)
     if labels.min() == labels.max():
         kind_missing = "failures" if labels.max() == 0 else "successes"
         raise ValueError(f"split seed {split.seed}: the train set has no {kind_missing}; SAFE needs both")
     cfg = det_lib.DetectorConfig(kind=kind, input_dim=batch.dim, hidden=pcfg.hidden)
-    grid = pcfg.grid.grid(seed_offset=split.seed * 1000)
-    res = training.train_grid(cfg, grid, tr.features, tr.mask, labels, train_config_for(pcfg, kind), progress=progress,
-                              desc=f"{MODEL_NAMES[kind]} seed {split.seed} ({len(grid)} configs)")
+    g = (pcfg.grid if grid is None else grid).grid(seed_offset=split.seed * 1000)
+    res = training.train_grid(cfg, g, tr.features, tr.mask, labels, train_config_for(pcfg, kind), progress=progress,
+                              desc=f"{MODEL_NAMES[kind]} seed {split.seed} ({len(g)} configs)")
     ev = batch.subset(split.eval_seen)
     horizon = _horizon(batch)[split.eval_seen]
     s = training.scores_for_grid(cfg, res.params, ev.features, ev.mask)
@@ -131,15 +168,36 @@ def fit_and_select(
     )
     # A diverged config (NaN loss) can never be selected.
     final = res.losses[:, -1]
-    aucs_sel = np.where(np.isfinite(final) & np.isfinite(aucs), aucs, -np.inf)
-    best = int(np.argmax(aucs_sel))
-    return FitResult(cfg, training.index_params(res.params, best), grid.config(best), aucs, res.losses, grid)
+    sel = np.where(np.isfinite(final) & np.isfinite(aucs), aucs, -np.inf)
+    return GridFit(str(batch.feature_name), cfg, res, sel, aucs)
 
 
-def _cp_for(scores: Scores, sub: RolloutBatch, bands: conformal.Bands) -> CPMetrics:
+def _fit_result(gf: GridFit, i: int, with_feature: bool) -> FitResult:
+    chosen = gf.trained.grid.config(i)
+    if with_feature:
+        chosen = {"feature": gf.feature, **chosen}
+    return FitResult(gf.config, training.index_params(gf.trained.params, i), chosen, gf.auc_raw, gf.trained.losses,
+                     gf.trained.grid)
+
+
+def fit_and_select(
+    batch: RolloutBatch,
+    split: splits.Split,
+    kind: ModelKind,
+    pcfg: ProtocolConfig,
+    *,
+    labels_override: PerRollout | None = None,
+    progress: bool = True,
+) -> FitResult:
+    """Train the grid on ``split.train``; select by eval-seen ROC-AUC at the task horizon (one split)."""
+    gf = fit_grid(batch, split, kind, pcfg, labels_override=labels_override, progress=progress)
+    return _fit_result(gf, int(np.argmax(gf.auc_seen)), with_feature=False)
+
+
+def _cp_for(scores: Scores, sub: RolloutBatch, bands: conformal.Bands, pcfg: ProtocolConfig) -> CPMetrics:
     out = metrics.cp_metrics(
         jnp.asarray(scores), jnp.asarray(sub.mask), jnp.asarray(sub.lengths), jnp.asarray(sub.labels),
-        jnp.asarray(bands.upper),
+        jnp.asarray(bands.upper), t_det_norm=pcfg.t_det_norm, after_end=pcfg.after_end,
     )
     return CPMetrics.from_arrays(bands.alphas, out)
 
@@ -154,11 +212,13 @@ class SeedArtefacts:
     scores: Mapping[str, Scores]  # "seen" / "unseen": eval rows' scores [n, T]
 
 
-def run_seed(
-    batch: RolloutBatch, seed: int, kind: ModelKind, pcfg: ProtocolConfig, *, progress: bool = True
+def _finish_seed(
+    batch: RolloutBatch, split: splits.Split, fit: FitResult, pcfg: ProtocolConfig,
+    grid_aucs: tuple[GridPoint, ...],
 ) -> tuple[SeedResult, SeedArtefacts]:
-    split = splits.task_split(batch.task_ids, seed)
-    fit = fit_and_select(batch, split, kind, pcfg, progress=progress)
+    """Score the selected config on eval-seen / eval-unseen, calibrate CP on eval-seen successes
+    (both quantile rules: the table reports each one's coverage), and measure."""
+    seed = split.seed
     horizon = _horizon(batch)
     parts = {"seen": split.eval_seen, "unseen": split.eval_unseen}
     scores, auc, auc_full = {}, {}, {}
@@ -172,16 +232,84 @@ def run_seed(
     succ = ev.labels == 0
     if succ.sum() < 4:
         raise ValueError(f"seed {seed}: only {int(succ.sum())} successful eval-seen rollouts; CP needs >= 4")
-    bands = conformal.calibrate(scores["seen"][succ], ev.lengths[succ], protocol_alphas(pcfg), seed=pcfg.cp_seed,
-                                length=batch.features.shape[1])
-    cp = {name: _cp_for(scores[name], batch.subset(rows), bands) for name, rows in parts.items()}
-    grid_aucs = tuple(GridPoint(fit.grid.config(i), float(a)) for i, a in enumerate(fit.grid_auc_seen))
+    by_rule = {
+        rule: conformal.calibrate(scores["seen"][succ], ev.lengths[succ], protocol_alphas(pcfg), seed=pcfg.cp_seed,
+                                  length=batch.features.shape[1], quantile=rule)
+        for rule in conformal.QUANTILE_RULES
+    }
+    cps = {rule: {name: _cp_for(scores[name], batch.subset(rows), b, pcfg) for name, rows in parts.items()}
+           for rule, b in by_rule.items()}
+    coverage = {rule: {part: 1.0 - c.rate("fpr", pcfg.alpha) for part, c in cp.items()} for rule, cp in cps.items()}
+    cp = cps[pcfg.cp_quantile]
     result = SeedResult(
         seed=seed, config=fit.chosen, auc_seen=auc["seen"], auc_unseen=auc["unseen"], grid_auc_seen=grid_aucs,
         cp_seen=cp["seen"], cp_unseen=cp["unseen"], auc_seen_full=auc_full["seen"],
-        auc_unseen_full=auc_full["unseen"], split=split.to_json(),
+        auc_unseen_full=auc_full["unseen"], split=split.to_json(), coverage=coverage,
     )
-    return result, SeedArtefacts(split=split, fit=fit, bands=bands, scores=scores)
+    return result, SeedArtefacts(split=split, fit=fit, bands=by_rule[pcfg.cp_quantile], scores=scores)
+
+
+def run_seed(
+    batch: RolloutBatch, seed: int, kind: ModelKind, pcfg: ProtocolConfig, *, progress: bool = True
+) -> tuple[SeedResult, SeedArtefacts]:
+    """One split on its own, its config selected on that split's eval-seen AUC."""
+    split = splits.task_split(batch.task_ids, seed, rule=pcfg.split_rule)
+    gf = fit_grid(batch, split, kind, pcfg, progress=progress)
+    fit = _fit_result(gf, int(np.argmax(gf.auc_seen)), with_feature=False)
+    grid_aucs = tuple(GridPoint(fit.grid.config(i), float(a)) for i, a in enumerate(gf.auc_raw))
+    return _finish_seed(batch, split, fit, pcfg, grid_aucs)
+
+
+def search_space(batches: Mapping[str, RolloutBatch], kind: ModelKind, pcfg: ProtocolConfig
+                 ) -> tuple[tuple[str, ...], SafeGrid, tuple[str, ...]]:
+    """(features searched, lr × λ grid, preset features the store lacks) for ``kind``."""
+    if pcfg.preset is None:
+        return tuple(batches), pcfg.grid, ()
+    space = presets.get(pcfg.preset).space(kind)
+    have = tuple(f for f in space.features if f in batches)
+    missing = tuple(f for f in space.features if f not in batches)
+    if not have:
+        raise ValueError(f"preset {pcfg.preset}: the store has none of its features {list(space.features)}; "
+                         f"it has {list(batches)}")
+    return have, SafeGrid(lrs=space.lrs, l2s=space.l2s, init_seeds=pcfg.grid.init_seeds), missing
+
+
+def _select(table: np.ndarray, how: str) -> np.ndarray:
+    """Per seed, the chosen candidate of ``table`` [seeds, candidates] (eval-seen AUCs, -inf = diverged)."""
+    if how == "per_seed":
+        return np.argmax(table, axis=1)
+    mean = np.where(np.isfinite(table).all(0), table.mean(0), -np.inf)  # diverged on any seed: never chosen
+    return np.full(table.shape[0], int(np.argmax(mean)))
+
+
+def run_model(batches: Mapping[str, RolloutBatch], kind: ModelKind, pcfg: ProtocolConfig, *, progress: bool = True
+              ) -> tuple[MethodResult, tuple[SeedArtefacts, ...]]:
+    """One SAFE model over every seed: search (features × grid), select, report."""
+    features, grid, missing = search_space(batches, kind, pcfg)
+    ref = batches[features[0]]
+    split_list = [splits.task_split(ref.task_ids, s, rule=pcfg.split_rule) for s in pcfg.seeds]
+    fits = [[fit_grid(batches[f], sp, kind, pcfg, grid, progress=progress) for f in features] for sp in split_list]
+    n_grid = len(fits[0][0].auc_seen)
+    table = np.stack([np.concatenate([gf.auc_seen for gf in row]) for row in fits])  # [seeds, features * grid]
+    raw = np.stack([np.concatenate([gf.auc_raw for gf in row]) for row in fits])
+    chosen = _select(table, pcfg.select)
+    several = len(features) > 1 or pcfg.preset is not None
+    runs = []
+    for si, sp in enumerate(split_list):
+        fi, gi = divmod(int(chosen[si]), n_grid)
+        gf = fits[si][fi]
+        fit = _fit_result(gf, gi, with_feature=several)
+        points = tuple(
+            GridPoint({**({"feature": fits[si][c // n_grid].feature} if several else {}),
+                       **fits[si][c // n_grid].trained.grid.config(c % n_grid)}, float(raw[si, c]))
+            for c in range(table.shape[1]))
+        runs.append(_finish_seed(batches[gf.feature], sp, fit, pcfg, points))
+    name = MODEL_NAMES[kind]
+    search = {"features": list(features), "features_not_in_store": list(missing), "lrs": list(grid.lrs),
+              "l2s": list(grid.l2s), "init_seeds": list(grid.init_seeds), "select": pcfg.select,
+              "mean_auc_seen": [float(x) for x in np.nanmean(raw, 0)]}
+    row = MethodResult.of(name, f"safe_{kind}", SAFE_GROUP, [r for r, _ in runs], pcfg.alpha, search=search)
+    return row, tuple(a for _, a in runs)
 
 
 def protocol_alphas(pcfg: ProtocolConfig) -> tuple[float, ...]:
@@ -202,13 +330,18 @@ class ProtocolResult:
         return {"protocol": dict(self.protocol), "methods": {n: m.to_json() for n, m in self.methods.items()}}
 
 
-def run_protocol(batch: RolloutBatch, pcfg: ProtocolConfig | None = None, *, progress: bool = True) -> ProtocolResult:
-    """SAFE-MLP / SAFE-LSTM under the paper's protocol, every seed of ``pcfg.seeds`` (default: the paper's)."""
+def run_protocol(
+    batch: RolloutBatch | Mapping[str, RolloutBatch], pcfg: ProtocolConfig | None = None, *, progress: bool = True
+) -> ProtocolResult:
+    """SAFE-MLP / SAFE-LSTM under the paper's protocol, every seed of ``pcfg.seeds`` (default: the paper's).
+
+    ``batch`` may be several features of one store ({feature name: batch}, same episodes), the
+    aggregations a preset searches."""
     pcfg = ProtocolConfig() if pcfg is None else pcfg
+    batches = {str(batch.feature_name): batch} if isinstance(batch, RolloutBatch) else dict(batch)
     methods, artefacts = {}, {}
     for kind in pcfg.models:
-        runs = [run_seed(batch, seed, kind, pcfg, progress=progress) for seed in pcfg.seeds]
-        name = MODEL_NAMES[kind]
-        methods[name] = MethodResult.of(name, f"safe_{kind}", SAFE_GROUP, [r for r, _ in runs], pcfg.alpha)
-        artefacts[name] = tuple(a for _, a in runs)
+        row, arts = run_model(batches, kind, pcfg, progress=progress)
+        methods[row.name] = row
+        artefacts[row.name] = arts
     return ProtocolResult(protocol=dataclasses.asdict(pcfg), methods=methods, artefacts=artefacts)

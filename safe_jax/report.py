@@ -52,9 +52,47 @@ def markdown_table(rows: Mapping[str, MethodResult], *, alpha: float, data_note:
         "",
         f"ROC-AUC of max_{{t<T_task}} s_t (T_task = the task's shortest rollout), ×100, mean ± std over "
         f"{n_seeds} task splits (30% of tasks unseen). CP columns at α = {alpha:g}: bal-acc, TPR, TNR ×100; "
-        "T-det = first flag / rollout length over failures (1 = never flagged).",
+        "T-det = (first step with s_t > δ_t, +1) / the rollout's own length over failures (1 = never flagged).",
     ]
     return "\n".join(lines) + "\n"
+
+
+def coverage_table(rows: Mapping[str, MethodResult], *, alpha: float) -> str:
+    """Empirical CP coverage (1 − FPR on successes) at ``alpha`` under both quantile rules, against
+    the nominal 1 − α. Eval-seen successes are the calibration set itself (D1 ∪ D2); eval-unseen
+    successes are held out (and come from other tasks)."""
+    covered = {n: r for n, r in rows.items() if _at(r, alpha).summary.coverage}
+    if not covered:
+        return ""
+    head = f"CP coverage at α = {alpha:g} (nominal 1 − α = {100 * (1 - alpha):.1f}), ×100, mean ± std over splits:"
+    lines = ["", head,
+             "", "| Method | authors' quantile, eval-seen | authors', eval-unseen | conservative, eval-seen "
+             "| conservative, eval-unseen |", "|---|---|---|---|---|"]
+    for name, row in covered.items():
+        c = _at(row, alpha).summary.coverage
+        cells = [_fmt(c.get(rule, {}).get(part)) for rule in ("authors", "conservative") for part in ("seen", "unseen")]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def search_table(rows: Mapping[str, MethodResult]) -> str:
+    """Each SAFE model's chosen configuration and the full search (seed-mean eval-seen AUC per candidate)."""
+    out = []
+    for name, row in rows.items():
+        if row.search is None or not row.per_seed:
+            continue
+        srch = row.search
+        chosen = {json.dumps(dict(s.config), sort_keys=True) for s in row.per_seed}
+        out += ["", f"{name}: selection '{srch['select']}' over {len(srch['mean_auc_seen'])} candidates; chosen "
+                + "; ".join(sorted(chosen))]
+        if srch.get("features_not_in_store"):
+            absent = ", ".join(srch["features_not_in_store"])
+            out.append(f"  preset features not in this store (not searched): {absent}")
+        out += ["", "| candidate | eval-seen ROC-AUC, mean over splits |", "|---|---|"]
+        for point, mean in zip(row.per_seed[0].grid_auc_seen, srch["mean_auc_seen"], strict=True):
+            cfg = {k: v for k, v in point.config.items() if k != "seed"}
+            out.append(f"| {', '.join(f'{k}={v}' for k, v in cfg.items())} | {100 * mean:.2f} |")
+    return "\n".join(out) + ("\n" if out else "")
 
 
 def machine() -> dict:
@@ -107,8 +145,14 @@ def write_report(
     if proto:
         ep = proto["train"]["epochs"]
         lstm_ep = proto.get("lstm_epochs") or ep
-        table += (f"\nSAFE training: {ep} epochs (LSTM {lstm_ep}; the paper uses 1000), grid lr "
-                  f"{list(proto['grid']['lrs'])} × λ {list(proto['grid']['l2s'])}, selected on eval-seen ROC-AUC.\n")
+        space = (f"preset {proto['preset']}" if proto.get("preset") else
+                 f"grid lr {list(proto['grid']['lrs'])} × λ {list(proto['grid']['l2s'])}")
+        sel = "averaged over the splits" if proto.get("select", "mean") == "mean" else "per split"
+        table += (f"\nSAFE training: {ep} epochs (LSTM {lstm_ep}; the paper uses 1000), init "
+                  f"{proto['train'].get('init', 'torch')}, {space}, selected on eval-seen ROC-AUC {sel}; "
+                  f"task splits '{proto.get('split_rule', 'paper')}', CP band '{proto.get('cp_quantile', 'authors')}' "
+                  f"quantile.\n")
+        table += coverage_table(rows, alpha=alpha) + search_table(rows)
     write_text_atomic(out / "table.md", table)
     pngs = []
     horizon = metrics.task_min_lengths(batch.lengths, batch.task_ids)

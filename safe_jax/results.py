@@ -133,10 +133,13 @@ class SeedResult:
     auc_seen_full: float | None = None  # max over the whole rollout (SAFE only)
     auc_unseen_full: float | None = None
     split: Mapping[str, Any] | None = None  # splits.Split.to_json()
+    # empirical CP coverage (1 − FPR on successes) at the operating α: {quantile rule: {"seen"/"unseen": value}}
+    coverage: Mapping[str, Mapping[str, float]] | None = None
 
     def to_json(self) -> dict:
         return {
             "seed": self.seed,
+            "coverage": None if self.coverage is None else {k: dict(v) for k, v in self.coverage.items()},
             "split": None if self.split is None else dict(self.split),
             "config": dict(self.config),
             "auc_seen": self.auc_seen,
@@ -161,11 +164,19 @@ class MethodSummary:
     auc_unseen_full: MeanStd = EMPTY
     cp_seen: CPAtAlpha | None = None
     cp_unseen: CPAtAlpha | None = None
+    # {quantile rule: {"seen"/"unseen": MeanStd}} of SeedResult.coverage (SAFE only; at the α it was computed)
+    coverage: Mapping[str, Mapping[str, MeanStd]] | None = None
 
     @classmethod
     def of(cls, per_seed: Sequence[SeedResult], alpha: float) -> MethodSummary:
         def cps(part: str) -> list[CPMetrics]:
             return [getattr(s, part) for s in per_seed if getattr(s, part) is not None]
+
+        covs = [s.coverage for s in per_seed if s.coverage is not None]
+        coverage = None
+        if covs:
+            coverage = {rule: {part: MeanStd.of(c[rule][part] for c in covs) for part in covs[0][rule]}
+                        for rule in covs[0]}
 
         return cls(
             alpha=float(alpha),
@@ -175,6 +186,7 @@ class MethodSummary:
             auc_unseen_full=MeanStd.of(s.auc_unseen_full for s in per_seed),
             cp_seen=CPAtAlpha.over_seeds(cps("cp_seen"), alpha),
             cp_unseen=CPAtAlpha.over_seeds(cps("cp_unseen"), alpha),
+            coverage=coverage,
         )
 
     def to_json(self) -> dict:
@@ -183,6 +195,8 @@ class MethodSummary:
             **{k: getattr(self, k).to_json() for k in ("auc_seen", "auc_unseen", "auc_seen_full", "auc_unseen_full")},
             "cp_seen": None if self.cp_seen is None else self.cp_seen.to_json(),
             "cp_unseen": None if self.cp_unseen is None else self.cp_unseen.to_json(),
+            "coverage": None if self.coverage is None else
+            {r: {p: m.to_json() for p, m in v.items()} for r, v in self.coverage.items()},
         }
 
 
@@ -199,6 +213,7 @@ class MethodResult:
     needs_samples: bool = False  # needs K sampled action chunks (gray in the paper's plots)
     search_grid: Mapping[str, tuple] | None = None  # the method's hyperparameter grid, as searched
     seconds: float | None = None  # wall time of all seeds (baselines; recorded, never asserted)
+    search: Mapping[str, Any] | None = None  # SAFE: the searched space and each candidate's seed-mean eval-seen AUC
 
     @classmethod
     def of(cls, name: str, key: str, group: str, per_seed: Sequence[SeedResult], alpha: float, **kw) -> MethodResult:
@@ -237,6 +252,8 @@ class MethodResult:
             out["grid"] = {k: list(v) for k, v in self.search_grid.items()}
         if self.seconds is not None:
             out["seconds"] = self.seconds
+        if self.search is not None:
+            out["search"] = dict(self.search)
         out["summary"] = self.summary.to_json()
         curve = self.cp_unseen_curve()
         if curve is not None:

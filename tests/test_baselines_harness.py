@@ -64,12 +64,12 @@ def test_cp_curves_are_valid_rates(full_run):
 
 
 def _numpy_cp_rates(scores, lengths, labels, band):
-    """TPR / TNR / bal-acc / T-det under one band, by loops: flag at the first t with s_t >= band(t)
+    """TPR / TNR / bal-acc / T-det under one band, by loops: flag at the first t with s_t > band(t) (the paper's rule)
     (the band's last value past its end); T-det = (first flag + 1) / length, 1 if never flagged."""
     flagged, rel = [], []
     for s, n in zip(scores, lengths, strict=True):
         b = band[np.minimum(np.arange(n), len(band) - 1)]
-        hits = np.flatnonzero(s[:n] >= b)
+        hits = np.flatnonzero(s[:n] > b)
         flagged.append(hits.size > 0)
         rel.append((hits[0] + 1) / n if hits.size else 1.0)
     flagged, rel, fail = np.asarray(flagged), np.asarray(rel), labels == 1
@@ -79,8 +79,10 @@ def _numpy_cp_rates(scores, lengths, labels, band):
 
 def test_cp_is_calibrated_on_eval_seen_successes_and_measured_on_eval_unseen(batch):
     """The harness's CP rates for a known score against a loop-by-loop recomputation: a band
-    calibrated on other rollouts (all of eval-seen, or eval-unseen) gives different rates."""
-    sp = splits.task_split(batch.task_ids, 0)
+    calibrated on other rollouts (all of eval-seen, or eval-unseen) gives different rates. On the
+    split rule this was written on ('rng_choice'): this fixture's paper split 0 is degenerate for the
+    known score at α = 0.1 (TPR 0, TNR 1), which could not tell bands apart."""
+    sp = splits.task_split(batch.task_ids, 0, rule="rng_choice")
 
     def score(b):
         return (np.cumsum(b.features[..., 0], axis=1) * b.mask).astype(np.float32)

@@ -1,11 +1,13 @@
 """The paper's protocol, exactly (issue 14): its task splits, the strict flag rule and T-det's
 normaliser, the authors' "by final end" rule, and the finite-sample CP quantile."""
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from safe_jax import conformal, metrics, splits
+from safe_jax import conformal, evaluate, metrics, presets, report, splits, store, synthetic, training
 
 
 def test_paper_split_gives_the_authors_unseen_tasks_on_libero_10():
@@ -81,3 +83,50 @@ def test_conservative_band_covers_at_least_one_minus_alpha_on_exchangeable_succe
             cover[rule].append(float((np.asarray(flag) < 0).mean()))
     assert np.mean(cover["conservative"]) >= 1 - alpha
     assert np.mean(cover["conservative"]) > np.mean(cover["authors"])
+
+
+def test_selection_averages_over_seeds_unless_asked_per_seed():
+    table = np.array([[0.9, 0.8, 0.7], [0.5, 0.95, 0.9], [0.6, 0.8, 0.99]])  # means 0.667 0.85 0.863
+    assert list(evaluate._select(table, "mean")) == [2, 2, 2]
+    assert list(evaluate._select(table, "per_seed")) == [0, 1, 2]
+    table[0, 2] = -np.inf  # diverged on one seed: never chosen by the mean rule
+    assert list(evaluate._select(table, "mean")) == [1, 1, 1]
+
+
+def test_pi0_libero_preset_is_the_papers_table():
+    p = presets.get("pi0-libero")
+    aggs = {f.split(":", 1)[1] for f in p.mlp.features}
+    assert aggs == {f"hori={h},diff={d}" for h in ("first", "last", "first_last")
+                    for d in ("first", "last", "first_last")}
+    assert p.mlp.lrs == p.lstm.lrs == (1e-5, 3e-5, 1e-4, 3e-4, 1e-3) and p.mlp.l2s == (1e-3, 1e-2, 1e-1)
+    assert dict(p.mlp.paper_best)["lr"] == "3e-5" and p.mlp.size == 135
+    assert presets.get("pi0fast-libero").lstm.l2s == (1e-3, 1e-2, 1e-1)
+    assert presets.get("openvla-libero").mlp.l2s[-1] == 1.0  # λ up to 1 where the paper searched it
+    assert set(presets.PRESETS) == {"pi0-libero", "pi0fast-libero", "openvla-libero", "pi0star-simplerenv"}
+    with pytest.raises(KeyError, match="known presets"):
+        presets.get("pi0-bridge")
+
+
+def test_a_preset_search_selects_the_informative_feature_and_reports_it(tmp_path):
+    """Two aggregations of one store, one carrying the planted signal and one pure noise: the
+    seed-averaged search picks the informative one for every split; the report names the chosen
+    config, the unsearched preset features, and both quantile rules' coverage."""
+    synthetic.write_store(tmp_path / "s", synthetic.SyntheticConfig(episodes_per_task=12, dim=8))
+    b = store.load_rollouts(tmp_path / "s")
+    good, bad = presets.get("pi0-libero").mlp.features[:2]
+    noise = np.random.default_rng(0).normal(size=b.features.shape).astype(np.float32) * b.mask[..., None]
+    batches = {good: dataclasses.replace(b, feature_name=good), bad: dataclasses.replace(b, features=noise,
+                                                                                        feature_name=bad)}
+    pcfg = evaluate.ProtocolConfig(models=("mlp",), seeds=(0, 1), preset="pi0-libero", hidden=16,
+                                   train=training.TrainConfig(epochs=100))
+    res = evaluate.run_protocol(batches, pcfg, progress=False)
+    row = res.methods["SAFE-MLP"]
+    assert {s.config["feature"] for s in row.per_seed} == {good}
+    assert len(row.per_seed[0].grid_auc_seen) == 2 * 15 and len(row.search["features_not_in_store"]) == 7
+    cov = row.summary.coverage
+    assert set(cov) == {"authors", "conservative"} and 0 <= cov["conservative"]["seen"].mean <= 1
+    assert cov["conservative"]["seen"].mean >= cov["authors"]["seen"].mean  # a wider band covers at least as much
+    report.write_report(tmp_path / "out", res, b, alpha=pcfg.alpha, store="test")
+    table = (tmp_path / "out" / "table.md").read_text()
+    assert "CP coverage at α = 0.15" in table and f"feature={good}" in table and "not in this store" in table
+

@@ -165,8 +165,10 @@ def run_baselines(
     alpha: float | None = None,
     options: registry.BaselineOptions | None = None,
     log: Callable[[str], None] | None = print,
+    split_rule: splits.SplitRule = "paper",
 ) -> BaselineRun:
-    """Every selected baseline over every seed's task split; see the module docstring.
+    """Every selected baseline over every seed's task split (``split_rule``: see :mod:`safe_jax.splits`);
+    see the module docstring.
 
     ``alpha`` (default :data:`DEFAULT_ALPHA`) is the operating point of the rows' summaries; it
     is added to ``alphas`` if not already calibrated there. A method that does not apply to the
@@ -178,7 +180,7 @@ def run_baselines(
     ref = next(iter(batches.values()))
     ref.require_both_classes("baseline evaluation")
     t_task = metrics.task_min_lengths(ref.lengths, ref.task_ids)
-    split_list = [splits.task_split(ref.task_ids, int(s)) for s in seeds]
+    split_list = [splits.task_split(ref.task_ids, int(s), rule=split_rule) for s in seeds]
     rows = {}
     for m in registry.select(methods):
         common = {"needs_samples": m.needs_samples, "search_grid": m.full_grid}

@@ -20,34 +20,39 @@ class Evaluate:
     """Evaluate under the paper's protocol (train per split seed) and write metrics.json,
     table.md and PNG plots; or, with --detector, evaluate one checkpoint."""
 
-    store: Path
+    store: Path | None = None
+    """the rollout store (required unless --show-preset)"""
     out: Path = Path("runs/evaluate")
     feature: str | None = None
     methods: Literal["safe", "all"] = "safe"
     """'all' adds every baseline of the paper's Table 1"""
     detector: Path | None = None
     """evaluate this checkpoint instead of training (the protocol options are then unused)"""
+    show_preset: bool = False
+    """print --preset's search space (and, with --store, which of its features the store has) and exit"""
     protocol: Annotated[evaluate.ProtocolConfig, tyro.conf.OmitArgPrefixes] = dataclasses.field(
         default_factory=evaluate.ProtocolConfig)
 
 
-def run_evaluation(batch, out: Path, pcfg: evaluate.ProtocolConfig, *, baselines: bool, store_name: str):
-    """SAFE under ``pcfg`` (and, with ``baselines``, every Table 1 baseline on the same splits) into ``out``."""
+def run_evaluation(batch, out: Path, pcfg: evaluate.ProtocolConfig, *, baselines: bool, store_name: str,
+                   features: dict | None = None):
+    """SAFE under ``pcfg`` (and, with ``baselines``, every Table 1 baseline on the same splits) into ``out``.
+    ``features`` ({name: batch}, same episodes as ``batch``) are what a preset searches."""
     from safe_jax import report
 
-    results = evaluate.run_protocol(batch, pcfg)
-    extra = _baseline_rows(batch, pcfg.seeds, pcfg.alpha, out) if baselines else None
+    results = evaluate.run_protocol(features or batch, pcfg)
+    extra = _baseline_rows(batch, pcfg.seeds, pcfg.alpha, out, pcfg.split_rule) if baselines else None
     payload = report.write_report(out, results, batch, alpha=pcfg.alpha, store=store_name, extra_rows=extra)
     print((out / "table.md").read_text())
     print(f"wrote {out}/metrics.json, table.md and {len(payload['plots'])} plots")
     return payload
 
 
-def _baseline_rows(batch, seeds, alpha: float, out: Path):
+def _baseline_rows(batch, seeds, alpha: float, out: Path, split_rule: str = "paper"):
     """Every Table 1 baseline under the same splits; their own report goes to ``out/baselines``."""
     from safe_jax.baselines import harness
 
-    results = harness.run_baselines(batch, seeds=tuple(seeds), methods="all", alpha=alpha)
+    results = harness.run_baselines(batch, seeds=tuple(seeds), methods="all", alpha=alpha, split_rule=split_rule)
     harness.save_report(results, out / "baselines")
     return harness.report_rows(results, alpha)
 
@@ -60,13 +65,32 @@ def baseline_extras(store: Path) -> tuple[str, ...]:
 
 
 def run(a: Evaluate):
-    from safe_jax.store import load_rollouts
+    from safe_jax import presets
+    from safe_jax.errors import ConfigError
+    from safe_jax.store import available_features, load_rollouts
 
+    if a.show_preset:
+        if a.protocol.preset is None:
+            raise ConfigError(f"--show-preset needs --preset NAME (one of {', '.join(presets.PRESETS)})")
+        have = available_features(a.store) if a.store is not None else None
+        text = presets.describe(presets.get(a.protocol.preset), have)
+        print(text)
+        return text
+    if a.store is None:
+        raise ConfigError("--store is required (the rollout store to evaluate)")
     if a.detector is not None:
         return _evaluate_checkpoint(a)
     extras = baseline_extras(a.store) if a.methods == "all" else ()
-    batch = load_rollouts(a.store, a.feature, extras=extras)
-    return run_evaluation(batch, a.out, a.protocol, baselines=a.methods == "all", store_name=str(a.store))
+    features = None
+    if a.protocol.preset is not None:
+        have = available_features(a.store)
+        wanted = [f for f in presets.get(a.protocol.preset).features() if f in have]
+        if not wanted:
+            raise ConfigError(f"preset {a.protocol.preset}: the store has none of its features; it has {have}")
+        features = {f: load_rollouts(a.store, f) for f in wanted}
+    batch = load_rollouts(a.store, a.feature if features is None else next(iter(features)), extras=extras)
+    return run_evaluation(batch, a.out, a.protocol, baselines=a.methods == "all", store_name=str(a.store),
+                          features=features)
 
 
 def _evaluate_checkpoint(a: Evaluate) -> dict:
@@ -80,7 +104,7 @@ def _evaluate_checkpoint(a: Evaluate) -> dict:
     split_seed = (det.meta.get("split") or {}).get("seed")
     parts = {"all": np.arange(batch.num)}
     if split_seed is not None and str(a.store) == det.meta.get("store"):
-        sp = splits.task_split(batch.task_ids, split_seed)
+        sp = splits.task_split(batch.task_ids, split_seed, rule=(det.meta.get("split") or {}).get("rule", "paper"))
         parts = {"seen": sp.eval_seen, "unseen": sp.eval_unseen}
     horizon = metrics.task_min_lengths(batch.lengths, batch.task_ids)
     out = {"detector": str(a.detector), "store": str(a.store), "alpha": det.alpha}
