@@ -101,6 +101,10 @@ class Args:
     5 s: openpi's LIBERO example pauses 11 s for an env reset, 2 s between calls (openpi_hooks.policy)"""
     record: bool = False
     """record every call's inputs and outputs to ./policy_records (openpi's PolicyRecorder)"""
+    rerun: str | None = None
+    """log each call live to a Rerun viewer at this address (a local `rerun`: rerun+http://127.0.0.1:9876/proxy)"""
+    rerun_save: Path | None = None
+    """log each call to this Rerun .rrd file (refused if it exists); see openpi_hooks.rerun_log"""
     skip_self_check: bool = False
     """serve without comparing the hooked actions to openpi's Policy.infer first (not recommended)"""
     detector: Path | None = None
@@ -136,6 +140,8 @@ class Args:
         if self.record and _has_records(RECORD_DIR):
             raise ConfigError(f"--record: {RECORD_DIR}/ already holds step_*.npy records, which openpi's recorder "
                               "would overwrite; move them away first")
+        if self.rerun_save is not None and self.rerun_save.exists():
+            raise ConfigError(f"--rerun-save {self.rerun_save} exists; move it away or choose another file")
 
 
 def create_base_policy(args: Args):
@@ -257,11 +263,17 @@ def create_server(args: Args, policy=None):
 
 def serve(args: Args) -> None:
     server = create_server(args)
+    from openpi_hooks import rerun_log
+
+    rerun = rerun_log.attach(server, addr=args.rerun, save=args.rerun_save)  # None without --rerun(-save)
     logging.info("creating server (host: %s, ip: %s)", socket.gethostname(), _local_ip())
     try:
         server.serve_forever()
     except OSError as e:  # binding: the port is taken, or the address is not this machine's
         raise ServeError(f"cannot serve on {args.host}:{args.port}: {e.strerror or e}") from e
+    finally:
+        if rerun is not None:
+            rerun.close()  # log what is queued, flush the sinks
 
 
 def _local_ip() -> str:
