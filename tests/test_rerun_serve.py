@@ -90,3 +90,18 @@ def test_served_episodes_logged_to_rrd_equal_the_client_replies(tmp_path):
         assert [v[0] for v in cols[f"{base}/prompt"]["TextLog:text"]] == [obs[0]["prompt"]]
         logged += len(rs)
     assert logged == len(replies) == log.accepted
+
+
+def test_serve_flags_parse_and_an_existing_rerun_save_file_is_refused(tmp_path):
+    import tyro
+
+    from openpi_hooks import serve as serve_cli
+    from safe_jax.errors import ConfigError
+
+    addr = "rerun+http://127.0.0.1:9876/proxy"
+    args = tyro.cli(serve_cli.Args, args=["--rerun", addr, "--rerun-save", str(tmp_path / "new.rrd"), "policy:tiny"])
+    assert args.rerun == addr and args.rerun_save == tmp_path / "new.rrd"
+    (tmp_path / "old.rrd").write_bytes(b"keep")
+    with pytest.raises(ConfigError, match="exists"):
+        tyro.cli(serve_cli.Args, args=["--rerun-save", str(tmp_path / "old.rrd"), "policy:tiny"])
+    assert (tmp_path / "old.rrd").read_bytes() == b"keep"
