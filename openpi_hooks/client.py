@@ -5,7 +5,7 @@ openpi's ``WebsocketClientPolicy`` whose ``reset()`` really starts a new monitor
     client = MonitoredClientPolicy(host="127.0.0.1", port=8000, api_key=None)
     for episode in ...:
         client.reset()                      # openpi's own client does nothing here
-        reply = client.infer(obs)           # reply["safe/flag"], reply["safe/score"], ...
+        reply = client.infer(obs)           # reply[wire.FLAG], reply[wire.SCORE], ... (safe_jax.wire)
 
 Every call carries the current episode's ``safe/episode_id`` (a fresh id at each ``reset()``), so
 the server's boundaries are exactly the client's: its automatic rules (prompt change, idle gap),
