@@ -130,3 +130,17 @@ def test_a_preset_search_selects_the_informative_feature_and_reports_it(tmp_path
     table = (tmp_path / "out" / "table.md").read_text()
     assert "CP coverage at α = 0.15" in table and f"feature={good}" in table and "not in this store" in table
 
+
+
+def test_official_baseline_variants_are_the_authors_formulas():
+    from safe_jax.baselines import action_consistency as ac
+    from safe_jax.baselines.common import cumsum_scores
+
+    s = np.array([[1.0, 3.0, 2.0, 9.0]], np.float32)
+    m = np.array([[True, True, True, False]])
+    assert cumsum_scores(s, m).tolist() == [[1.0, 4.0, 6.0, 0.0]]  # the paper's cumsum
+    assert cumsum_scores(s, m, running_mean=True).tolist() == [[1.0, 2.0, 2.0, 0.0]]  # the authors' running mean
+    x, y = jnp.zeros((1, 2)), jnp.ones((1, 2))  # one sample each, ‖x − y‖² = 2
+    # biased MMD² of single points = 2 − 2k(x, y): k = exp(−d²/2) (paper) vs exp(−d²) (authors)
+    assert float(ac._mmd2_rbf(x, y, ac.RBF_BANDWIDTH)) == pytest.approx(2 - 2 * np.exp(-1.0))
+    assert float(ac._mmd2_rbf(x, y, ac.OFFICIAL_RBF_BANDWIDTH)) == pytest.approx(2 - 2 * np.exp(-2.0), rel=1e-6)

@@ -15,6 +15,8 @@ Inputs are padded ``[N, T, ...]`` (time order matters); the stride comes from ``
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,6 +24,7 @@ import numpy as np
 from safe_jax.baselines.common import Actions, EnvSteps, Samples, StepMask, StepScores
 
 RBF_BANDWIDTH = 1.0
+OFFICIAL_RBF_BANDWIDTH = 0.5 ** 0.5  # the authors' code: exp(−‖u−v‖²), i.e. 2h² = 1
 
 
 def strides_from_env_steps(env_steps: EnvSteps, mask: StepMask) -> np.ndarray:
@@ -56,8 +59,8 @@ def _mmd2_rbf(x, y, h):
     return gram(x, x).mean() + gram(y, y).mean() - 2.0 * gram(x, y).mean()
 
 
-@jax.jit
-def _stac(samples, strides, step_ok):
+@functools.partial(jax.jit, static_argnames=("bandwidth",))
+def _stac(samples, strides, step_ok, bandwidth=RBF_BANDWIDTH):
     """``samples [N, T, K, H, a]``, ``strides [N, T]``, ``step_ok [N, T]`` -> ``[N, T]``."""
     horizon = samples.shape[-2]
     prev = jnp.concatenate([jnp.zeros_like(samples[:, :1]), samples[:, :-1]], axis=1)
@@ -65,7 +68,7 @@ def _stac(samples, strides, step_ok):
     def one(cur, prv, s):  # [K, H, a] x2, scalar
         c, p, valid = _overlap(cur, prv, s, horizon)
         k = cur.shape[0]
-        mmd = _mmd2_rbf(c.reshape(k, -1), p.reshape(k, -1), RBF_BANDWIDTH)
+        mmd = _mmd2_rbf(c.reshape(k, -1), p.reshape(k, -1), bandwidth)
         return jnp.where(valid.any(), mmd, 0.0)
 
     out = jax.vmap(jax.vmap(one))(samples, prev, strides)
@@ -95,14 +98,15 @@ def _step_ok(mask: np.ndarray) -> np.ndarray:
     return ok
 
 
-def stac_scores(samples: Samples, env_steps: EnvSteps, mask: StepMask) -> StepScores:
-    """STAC per step."""
+def stac_scores(samples: Samples, env_steps: EnvSteps, mask: StepMask, *, bandwidth: float = RBF_BANDWIDTH
+                ) -> StepScores:
+    """STAC per step (RBF ``bandwidth`` h: kernel exp(−d² / 2h²))."""
     samples = np.asarray(samples, np.float32)
     if samples.ndim != 5 or samples.shape[2] < 2:
         raise ValueError(f"STAC needs samples [N, T, K>=2, H, a], got {samples.shape}")
     mask = np.asarray(mask, bool)
     s = strides_from_env_steps(env_steps, mask)
-    return np.asarray(_stac(samples, s, _step_ok(mask)))
+    return np.asarray(_stac(samples, s, _step_ok(mask), bandwidth=float(bandwidth)))
 
 
 def stac_single_scores(actions: Actions, env_steps: EnvSteps, mask: StepMask) -> StepScores:

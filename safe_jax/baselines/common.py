@@ -40,10 +40,15 @@ StepSamples = Float[ArrayLike, "e k h a"]  # K sampled chunks per (compacted) st
 DEFAULT_CHUNK = 512
 
 
-def cumsum_scores(scores: PaddedScores, mask: StepMask) -> StepScores:
-    """Cumulative sum over time of the valid steps (padded steps contribute 0)."""
+def cumsum_scores(scores: PaddedScores, mask: StepMask, *, running_mean: bool = False) -> StepScores:
+    """Cumulative sum over time of the valid steps (padded steps contribute 0): the paper's
+    "cumsum". ``running_mean``: the sum divided by the steps so far, what the authors' code computes
+    under that name (``--baselines-as official``)."""
     s = np.where(mask, scores, 0.0)
-    return np.cumsum(s, axis=1, dtype=np.float64).astype(np.float32) * mask
+    out = np.cumsum(s, axis=1, dtype=np.float64)
+    if running_mean:
+        out = out / np.arange(1, s.shape[1] + 1)[None, :]
+    return out.astype(np.float32) * mask
 
 
 def compact(x: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -112,8 +112,9 @@ def evaluate_method(
                     a, u = s_seen, s_unseen
                 else:
                     c["cumsum"] = cs
-                    a = cumsum_scores(s_seen, seen_ref.mask) if cs else s_seen
-                    u = cumsum_scores(s_unseen, unseen_ref.mask) if cs else s_unseen
+                    rm = opts.flavour == "official"  # the authors' "cumsum" is a running mean
+                    a = cumsum_scores(s_seen, seen_ref.mask, running_mean=rm) if cs else s_seen
+                    u = cumsum_scores(s_unseen, unseen_ref.mask, running_mean=rm) if cs else s_unseen
                 if not (np.isfinite(a).all() and np.isfinite(u).all()):
                     raise FloatingPointError(f"{method.key} {c}: non-finite scores")
                 configs.append(c)

@@ -45,6 +45,9 @@ class BaselineOptions:
     kmeans_iters: int = 50
     ood: ood.OODConfig = dataclasses.field(default_factory=ood.OODConfig)
     seed: int = 0
+    flavour: str = "paper"
+    """'paper': the methods as the paper describes them; 'official': the authors' code's variants where
+    implemented (cumsum = running mean, STAC kernel exp(−d²)); docs/fidelity.md lists the rest"""
 
 
 Scored = list[tuple[dict, list[np.ndarray]]]  # [(config, [scores per eval split])]
@@ -207,8 +210,9 @@ _cluster_entropy = _per_step_eval(
 
 
 def _stac(train, evals, opts):
-    del train, opts
-    return [({}, [ac.stac_scores(e.extras[SAMPLES], e.env_steps, e.mask) * e.mask for e in evals])]
+    del train
+    h = ac.OFFICIAL_RBF_BANDWIDTH if opts.flavour == "official" else ac.RBF_BANDWIDTH
+    return [({}, [ac.stac_scores(e.extras[SAMPLES], e.env_steps, e.mask, bandwidth=h) * e.mask for e in evals])]
 
 
 def _stac_single(train, evals, opts):

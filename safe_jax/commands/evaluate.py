@@ -28,6 +28,8 @@ class Evaluate:
     """'all' adds every baseline of the paper's Table 1"""
     detector: Path | None = None
     """evaluate this checkpoint instead of training (the protocol options are then unused)"""
+    baselines_as: Literal["paper", "official"] = "paper"
+    """with --methods all: 'official' runs the authors' code's variants where implemented (docs/fidelity.md)"""
     show_preset: bool = False
     """print --preset's search space (and, with --store, which of its features the store has) and exit"""
     protocol: Annotated[evaluate.ProtocolConfig, tyro.conf.OmitArgPrefixes] = dataclasses.field(
@@ -35,24 +37,25 @@ class Evaluate:
 
 
 def run_evaluation(batch, out: Path, pcfg: evaluate.ProtocolConfig, *, baselines: bool, store_name: str,
-                   features: dict | None = None):
+                   features: dict | None = None, baselines_as: str = "paper"):
     """SAFE under ``pcfg`` (and, with ``baselines``, every Table 1 baseline on the same splits) into ``out``.
     ``features`` ({name: batch}, same episodes as ``batch``) are what a preset searches."""
     from safe_jax import report
 
     results = evaluate.run_protocol(features or batch, pcfg)
-    extra = _baseline_rows(batch, pcfg.seeds, pcfg.alpha, out, pcfg.split_rule) if baselines else None
+    extra = _baseline_rows(batch, pcfg.seeds, pcfg.alpha, out, pcfg.split_rule, baselines_as) if baselines else None
     payload = report.write_report(out, results, batch, alpha=pcfg.alpha, store=store_name, extra_rows=extra)
     print((out / "table.md").read_text())
     print(f"wrote {out}/metrics.json, table.md and {len(payload['plots'])} plots")
     return payload
 
 
-def _baseline_rows(batch, seeds, alpha: float, out: Path, split_rule: str = "paper"):
+def _baseline_rows(batch, seeds, alpha: float, out: Path, split_rule: str = "paper", flavour: str = "paper"):
     """Every Table 1 baseline under the same splits; their own report goes to ``out/baselines``."""
-    from safe_jax.baselines import harness
+    from safe_jax.baselines import harness, registry
 
-    results = harness.run_baselines(batch, seeds=tuple(seeds), methods="all", alpha=alpha, split_rule=split_rule)
+    results = harness.run_baselines(batch, seeds=tuple(seeds), methods="all", alpha=alpha, split_rule=split_rule,
+                                    options=registry.BaselineOptions(flavour=flavour))
     harness.save_report(results, out / "baselines")
     return harness.report_rows(results, alpha)
 
@@ -90,7 +93,7 @@ def run(a: Evaluate):
         features = {f: load_rollouts(a.store, f) for f in wanted}
     batch = load_rollouts(a.store, a.feature if features is None else next(iter(features)), extras=extras)
     return run_evaluation(batch, a.out, a.protocol, baselines=a.methods == "all", store_name=str(a.store),
-                          features=features)
+                          features=features, baselines_as=a.baselines_as)
 
 
 def _evaluate_checkpoint(a: Evaluate) -> dict:
