@@ -9,8 +9,8 @@ pytest.importorskip("openpi")
 pytest.importorskip("openpi_client")
 
 import jax  # noqa: E402
-
 from openpi_client import websocket_client_policy  # noqa: E402
+
 from openpi_hooks import serve as serve_cli  # noqa: E402
 from openpi_hooks import tiny  # noqa: E402
 from openpi_hooks.policy import MonitoredPolicy, ObservationError  # noqa: E402
@@ -70,7 +70,8 @@ def test_actions_identical_to_the_plain_openpi_policy(policy, base_policy):
 def test_client_gets_actions_and_safe_keys(server, monitor):
     client = _client(server)
     meta = client.get_server_metadata()
-    assert meta["safe/detector"]["feature"] == FEATURE and meta["safe/detector"]["alpha"] == pytest.approx(monitor.alpha)
+    assert meta["safe/detector"]["feature"] == FEATURE
+    assert meta["safe/detector"]["alpha"] == pytest.approx(monitor.alpha)
     assert FEATURE in meta["safe/features"]
     out = client.infer(_obs(episode="e", **{"safe/episode_id": "ep-a", "safe/return_features": True}))
     assert out["actions"].shape == (10, 7)
@@ -148,7 +149,8 @@ def test_mismatched_detector_and_collection_mode(base_policy):
     assert "dim 32" in out["safe/error"] and bool(out["safe/flag"]) is True
     assert "dim 32" in mp.metadata["safe/detector_error"]
     assert out[f"safe/feature/{FEATURE}"].shape == (64,)
-    collect = MonitoredPolicy(base_policy, monitor=None, features=(FEATURE, "pi0/pre_velocity:hori=first_last,diff=mean"))
+    collect = MonitoredPolicy(base_policy, monitor=None,
+                              features=(FEATURE, "pi0/pre_velocity:hori=first_last,diff=mean"))
     out = collect.infer(_obs(**{"safe/return_features": True}))
     assert "safe/score" not in out and "safe/error" not in out
     assert out["safe/feature/pi0/pre_velocity:hori=first_last,diff=mean"].shape == (128,)
@@ -189,3 +191,10 @@ def test_serve_cli_parses_openpi_style_flags(tmp_path):
     tiny_args = tyro.cli(serve_cli.Args, args=["policy:tiny", "--policy.model", "pi0_fast"])
     assert isinstance(tiny_args.policy, serve_cli.Tiny) and tiny_args.policy.model == "pi0_fast"
     assert isinstance(tyro.cli(serve_cli.Args, args=[]).policy, serve_cli.Default)
+    pi05 = tyro.cli(serve_cli.Args, args=["policy:tiny", "--policy.model", "pi05"])
+    assert pi05.policy.model == "pi05"
+    ckpt = tyro.cli(serve_cli.Args, args=["policy:checkpoint", "--policy.config", "pi05_libero", "--policy.dir", "C"])
+    # the self-check's example for a LIBERO config is openpi's LIBERO example observation
+    assert set(serve_cli.example_observation(ckpt)) >= {"observation/image", "observation/wrist_image",
+                                                         "observation/state", "prompt"}
+    assert "cam_high" in serve_cli.example_observation(tyro.cli(serve_cli.Args, args=[]))["images"]  # ALOHA_SIM's
