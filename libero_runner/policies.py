@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
+import os
 from pathlib import Path
 import time
 from typing import Annotated, Any, Protocol
@@ -46,6 +47,8 @@ class PolicySpec:
     url: Annotated[str, tyro.conf.arg(aliases=("--policy",))] = "ws://127.0.0.1:8000"
     servers: str | None = None
     """several policy servers, 'host:port,host:port' (replaces the url): worker i talks to server i mod n"""
+    api_key: str | None = None
+    """the key of a server started with --api-key (default: $SAFE_JAX_API_KEY, the variable serve reads too)"""
     config: str | None = None
     """openpi training config name (e.g. pi0_libero), to load the policy in this process"""
     dir: str | None = None
@@ -98,6 +101,7 @@ def make_policy(spec: PolicySpec) -> Policy:
     if url.startswith(("ws://", "wss://")):
         return WebsocketPolicy(
             url,
+            api_key=spec.api_key if spec.api_key is not None else os.environ.get(wire.API_KEY_ENV) or None,
             attempts=spec.connect_attempts,
             open_timeout_s=spec.connect_timeout_s,
             backoff_s=spec.retry_backoff_s,
@@ -138,6 +142,7 @@ class WebsocketPolicy:
         self,
         url: str,
         *,
+        api_key: str | None = None,
         attempts: int = 5,
         open_timeout_s: float = 10.0,
         backoff_s: float = 2.0,
@@ -148,6 +153,7 @@ class WebsocketPolicy:
         if attempts < 1:
             raise ValueError(f"connect attempts must be >= 1, got {attempts}")
         self.url = url
+        self._headers = {wire.AUTH_HEADER: wire.auth_value(api_key)} if api_key else None
         self._attempts = attempts
         self._open_timeout_s = open_timeout_s
         self._backoff_s = backoff_s
@@ -167,7 +173,8 @@ class WebsocketPolicy:
                 time.sleep(self._backoff_s * attempt)
             try:
                 ws = websockets.sync.client.connect(
-                    self.url, compression=None, max_size=None, open_timeout=self._open_timeout_s
+                    self.url, compression=None, max_size=None, open_timeout=self._open_timeout_s,
+                    additional_headers=self._headers,
                 )
                 self.metadata = self._msgpack.unpackb(ws.recv(timeout=self._open_timeout_s))
                 self._ws = ws
@@ -178,6 +185,11 @@ class WebsocketPolicy:
                 last = e
                 if type(e).__name__ == "InvalidURI":
                     break
+                if getattr(getattr(e, "response", None), "status_code", None) == 401:  # retrying cannot help
+                    raise PolicyUnreachable(
+                        f"the policy server at {self.url} refused the API key (HTTP 401): pass the server's "
+                        f"--api-key as --policy.api-key or ${wire.API_KEY_ENV}"
+                    ) from None
         raise PolicyUnreachable(
             f"could not connect to the policy server at {self.url} after {self._attempts} attempt(s) "
             f"({type(last).__name__}: {last}); is it running (e.g. `python -m openpi_hooks.serve ...`)?"

@@ -34,7 +34,7 @@ from typing import Literal
 
 import tyro
 
-from safe_jax import checks
+from safe_jax import checks, wire
 from safe_jax.errors import ConfigError, SafeJaxError
 
 
@@ -79,7 +79,7 @@ DEFAULT_CHECKPOINT = {
     EnvMode.DROID: ("pi05_droid", "gs://openpi-assets/checkpoints/pi05_droid"),
     EnvMode.LIBERO: ("pi05_libero", "gs://openpi-assets/checkpoints/pi05_libero"),
 }
-API_KEY_ENV = "SAFE_JAX_API_KEY"
+API_KEY_ENV = wire.API_KEY_ENV
 
 
 @dataclasses.dataclass

@@ -41,6 +41,7 @@ import websockets
 import websockets.asyncio.server as _server
 
 from openpi_hooks.policy import MonitoredPolicy, ObservationError, Session
+from safe_jax import wire
 
 logger = logging.getLogger(__name__)
 
@@ -115,8 +116,8 @@ class MonitoredPolicyServer(_openpi_server.WebsocketPolicyServer):
         if request.path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
         if self._api_key is not None:
-            got = request.headers.get("Authorization", "")
-            if not hmac.compare_digest(got.encode(), f"Api-Key {self._api_key}".encode()):
+            got = request.headers.get(wire.AUTH_HEADER, "")
+            if not hmac.compare_digest(got.encode(), wire.auth_value(self._api_key).encode()):
                 logger.warning("refused %s: missing or wrong API key", connection.remote_address)
                 return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
         return None

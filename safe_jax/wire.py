@@ -104,6 +104,18 @@ META_MODEL = _declare("safe/model", "metadata", "str", "the model kind: 'pi0', '
 
 REQUEST_KEYS = tuple(k.key for k in KEYS if k.direction == "request")
 
+# ----------------------------------------------------------------------------- authentication (HTTP, before handshake)
+
+# openpi_client's ``api_key=`` sends this header; a server started with --api-key checks it.
+AUTH_HEADER = "Authorization"
+# Where the server (``--api-key``) and the collector (``--policy.api-key``) read the key by default.
+API_KEY_ENV = "SAFE_JAX_API_KEY"
+
+
+def auth_value(api_key: str) -> str:
+    """The ``Authorization`` header value for ``api_key`` (openpi_client's spelling)."""
+    return f"Api-Key {api_key}"
+
 
 def feature_key(name: str) -> str:
     """The reply key of feature ``name`` (e.g. ``pi0/pre_velocity:hori=mean,diff=last``)."""

@@ -130,6 +130,24 @@ def test_missing_or_wrong_api_key_is_http_401_before_the_handshake(server, canar
     canary.check()
 
 
+def test_the_collector_sends_the_api_key_and_a_wrong_one_is_one_clear_error(server, canary, monkeypatch):
+    """``safe-jax collect``'s websocket policy reaches a keyed server (key from --policy.api-key or the
+    environment variable serve reads too); a wrong key fails at once, naming the flag, not after retries."""
+    from libero_runner.policies import PolicySpec, PolicyUnreachable, make_policy
+
+    monkeypatch.setenv("SAFE_JAX_API_KEY", KEY)
+    served = make_policy(PolicySpec(url=f"ws://127.0.0.1:{server.port}", connect_attempts=1))
+    try:
+        reply = served.infer(tiny.libero_example(0))
+        assert reply["actions"].shape == (10, 7)
+    finally:
+        served.close()
+    with pytest.raises(PolicyUnreachable, match=r"refused the API key \(HTTP 401\).*--policy.api-key"):
+        make_policy(PolicySpec(url=f"ws://127.0.0.1:{server.port}", api_key="wrong-key", connect_attempts=3,
+                               retry_backoff_s=30.0))  # a retry would sleep 30 s; the refusal must come first
+    canary.check()
+
+
 def test_health_check_needs_no_key_and_is_answered_during_inference(server, policy, canary):
     """A model call blocked on purpose: /healthz and the handshake still answer (inference is off the loop)."""
     release, entered = threading.Event(), threading.Event()
