@@ -90,7 +90,7 @@ def test_query_step_observations_identical_with_and_without_render_skipping(env1
     env10.render_every_step = False
     (req_all, renders_all, res_all), (req_skip, renders_skip, res_skip) = runs[True], runs[False]
     assert len(req_all) == len(req_skip) == 4  # queries at t = 10, 15, 20, 25
-    for a, b in zip(req_all, req_skip):
+    for a, b in zip(req_all, req_skip, strict=True):
         assert a.keys() == b.keys()
         for k in a:
             if isinstance(a[k], np.ndarray):
