@@ -107,7 +107,8 @@ def _evaluate_checkpoint(a: Evaluate) -> dict:
     split_seed = (det.meta.get("split") or {}).get("seed")
     parts = {"all": np.arange(batch.num)}
     if split_seed is not None and str(a.store) == det.meta.get("store"):
-        sp = splits.task_split(batch.task_ids, split_seed, rule=(det.meta.get("split") or {}).get("rule", "paper"))
+        # a checkpoint whose split records no rule predates issue 14: it was split by the old rule
+        sp = splits.task_split(batch.task_ids, split_seed, rule=det.meta["split"].get("rule", "rng_choice"))
         parts = {"seen": sp.eval_seen, "unseen": sp.eval_unseen}
     horizon = metrics.task_min_lengths(batch.lengths, batch.task_ids)
     out = {"detector": str(a.detector), "store": str(a.store), "alpha": det.alpha}
