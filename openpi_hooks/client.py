@@ -6,6 +6,7 @@ openpi's ``WebsocketClientPolicy`` whose ``reset()`` really starts a new monitor
     for episode in ...:
         client.reset()                      # openpi's own client does nothing here
         reply = client.infer(obs)           # reply[wire.FLAG], reply[wire.SCORE], ... (safe_jax.wire)
+        client.report_outcome(success)      # with --online-state: sent on the next call (the next episode's first)
 
 Every call carries the current episode's ``safe/episode_id`` (a fresh id at each ``reset()``), so
 the server's boundaries are exactly the client's: its automatic rules (prompt change, idle gap),
@@ -33,6 +34,7 @@ class MonitoredClientPolicy(websocket_client_policy.WebsocketClientPolicy):
         self._run = uuid.uuid4().hex[:12]  # ids stay unique across clients and restarts
         self._counter = itertools.count()
         self.episode_id = self._new_id()
+        self._outcome: bool | None = None
 
     def _new_id(self) -> str:
         return f"{self._run}-{next(self._counter)}"
@@ -41,7 +43,17 @@ class MonitoredClientPolicy(websocket_client_policy.WebsocketClientPolicy):
         request = {**obs, wire.EPISODE_ID: self.episode_id}
         if self._return_features:
             request[wire.RETURN_FEATURES] = True
-        return super().infer(request)
+        if self._outcome is not None:
+            request[wire.OUTCOME] = self._outcome
+        reply = super().infer(request)
+        self._outcome = None  # sent once: only after the server answered (a failed call keeps it for the retry)
+        return reply
+
+    def report_outcome(self, success: bool) -> None:
+        """The finished episode's outcome, for a server with online calibration: it starts a new episode
+        (as :meth:`reset`) and goes with that episode's first call, which reports the one before it."""
+        self.reset()
+        self._outcome = bool(success)
 
     def reset(self) -> None:
         """Start a new monitor episode at the next call (a fresh detector state, ``safe/step`` 0)."""

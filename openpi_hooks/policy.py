@@ -15,6 +15,13 @@ starts on
 - an idle gap: more than ``episode_idle_s`` between the previous reply and this request (the env
   reset between two episodes of the same task; see :data:`DEFAULT_EPISODE_IDLE_S`).
 
+Online calibration (``online=``, :class:`~openpi_hooks.online_band.OnlineBand`): a client reports an
+episode's outcome with ``safe/outcome`` on its last call, or on the first call of the next episode (a
+call that starts an episode reports the previous one). The outcome updates the shared band state
+(saved at once); each episode is monitored with the band the state gave when it started, passed to
+the jitted step as a param of the same shape (no recompile). One outcome per episode counts; a
+second one, or one before any episode, is logged and ignored.
+
 Each new episode is logged with its reason; the reply's ``safe/episode`` counts the episodes of
 the connection (0 for the first) and ``safe/episode_start`` says why this call started one ('' when
 it continues one). The keys and their meaning: :mod:`safe_jax.wire`.
@@ -46,6 +53,7 @@ from openpi.policies import policy as _policy
 
 from openpi_hooks import features as hook_features
 from openpi_hooks import guards, jax_cache, pi0_fast_features
+from openpi_hooks.online_band import OnlineBand
 from safe_jax import wire
 from safe_jax.errors import SafeJaxError
 
@@ -81,6 +89,12 @@ class Session:
     last_reply_t: float | None = None
     started_by: str = ""
     """why the current call started an episode ('' when it continues one)"""
+    band: Any = None
+    """with online calibration: the band the current episode is monitored with"""
+    flagged: bool = False
+    """any call of the current episode flagged by the detector (not by --on-monitor-error)"""
+    reported: bool = False
+    """the current episode's outcome has been reported"""
 
 
 class MonitoredPolicy(_policy.BasePolicy):
@@ -96,9 +110,11 @@ class MonitoredPolicy(_policy.BasePolicy):
         entropy_vocab: Literal["full", "action"] | tuple[int, int] = "full",
         episode_idle_s: float | None = DEFAULT_EPISODE_IDLE_S,
         clock: Callable[[], float] = time.monotonic,
+        online: OnlineBand | None = None,
     ):
         """``episode_idle_s``: an idle gap longer than this starts a new episode (None: never);
-        ``clock``: the time source of that rule (tests pass a fake one)."""
+        ``clock``: the time source of that rule (tests pass a fake one); ``online``: the band state
+        that reported outcomes update (needs a monitor)."""
         guards.require_attrs(
             policy, ["_model", "_input_transform", "_output_transform", "_sample_kwargs", "_rng", "metadata"],
             "openpi Policy",
@@ -139,6 +155,9 @@ class MonitoredPolicy(_policy.BasePolicy):
             if self.monitor_error:
                 logger.error("detector disabled: %s (replies carry safe/error)", self.monitor_error)
         self._monitor_active = monitor is not None and not self.monitor_error
+        if online is not None and monitor is None:
+            raise ValueError("online calibration needs a monitor (a detector)")
+        self.online = online
         self._graphdef, self._model_state = nnx.split(model)
         self._signature = None
         self._default_session = Session()
@@ -195,6 +214,7 @@ class MonitoredPolicy(_policy.BasePolicy):
             wire.META_ON_MONITOR_ERROR: self.on_monitor_error,
             wire.META_NUM_SAMPLES: self.num_samples,
             wire.META_MODEL: self.kind,
+            wire.META_ONLINE: self.online.metadata() if self.online is not None else None,
         }
 
     def new_session(self) -> Session:
@@ -267,10 +287,11 @@ class MonitoredPolicy(_policy.BasePolicy):
             noise = noise[None] if noise.ndim == 2 else noise
         observation = _model.Observation.from_dict(inputs)
 
-        mon_params = self.monitor.params if self._monitor_active else None
         # decided on a copy: a call that fails below leaves the session as it was
         trial = dataclasses.replace(session)
         self._next_episode(trial, request, prompt, arrived)
+        outcome = self._outcome_target(session, trial, request)
+        mon_params = self._episode_params(session, trial, outcome)
         mon_state = trial.state if self._monitor_active else None
 
         start = time.monotonic()
@@ -289,6 +310,13 @@ class MonitoredPolicy(_policy.BasePolicy):
             logger.info("%s: episode %d starts (%s)", session.name, trial.episode, trial.started_by)
         if self._monitor_active:
             trial.state = new_state
+            m = out["monitor"]
+            trial.flagged = trial.flagged or bool(m["flag"] & m["valid"] & m["finite"])
+        if outcome is not None:  # saved before the session moves on: a failed save fails the call, retried whole
+            success, previous = outcome
+            self.online.observe(success, session.flagged if previous else trial.flagged)
+            if not previous:
+                trial.reported = True
         trial.calls += 1
         trial.last_reply_t = self._clock()
         for f in dataclasses.fields(Session):
@@ -300,7 +328,49 @@ class MonitoredPolicy(_policy.BasePolicy):
         outputs.update(self._safe_keys(out, inputs, request))
         outputs[wire.EPISODE] = np.int32(session.episode)
         outputs[wire.EPISODE_START] = session.started_by
+        if self.online is not None:
+            outputs[wire.ONLINE_MULTIPLIER] = np.float32(self.online.multiplier)
+            outputs[wire.ONLINE_EPISODES] = np.int32(self.online.episodes)
         return outputs
+
+    def _outcome_target(self, session: Session, trial: Session, request: dict) -> tuple[bool, bool] | None:
+        """``(success, reports_previous_episode)`` for a ``safe/outcome`` this call carries and that
+        counts; None when there is none, online calibration is off, or it cannot count (logged)."""
+        if wire.OUTCOME not in request:
+            return None
+        if self.online is None:
+            logger.warning("%s: %s ignored: the server runs without --online-state", session.name, wire.OUTCOME)
+            return None
+        if not self._monitor_active:
+            logger.warning("%s: %s ignored: the detector cannot run (%s)", session.name, wire.OUTCOME,
+                           self.monitor_error)
+            return None
+        success = bool(np.asarray(request[wire.OUTCOME]))
+        if trial.started_by:  # the first call of an episode reports the one before it
+            if session.episode < 0 or session.reported:
+                logger.warning("%s: %s on the first call of episode %d ignored: %s", session.name, wire.OUTCOME,
+                               trial.episode, "no episode before it" if session.episode < 0 else
+                               "the previous episode's outcome was already reported")
+                return None
+            return success, True
+        if trial.reported:
+            logger.warning("%s: a second %s for episode %d ignored", session.name, wire.OUTCOME, trial.episode)
+            return None
+        return success, False
+
+    def _episode_params(self, session: Session, trial: Session, outcome: tuple[bool, bool] | None):
+        """The monitor params of this call: with online calibration, the band fixed at the episode's
+        start (the state after the previous episode's outcome when this call reports it)."""
+        if not self._monitor_active:
+            return None
+        if self.online is None:
+            return self.monitor.params
+        if trial.started_by:
+            if outcome is not None and outcome[1]:
+                trial.band = self.online.band_after(outcome[0], session.flagged)
+            else:
+                trial.band = self.online.band()
+        return {**self.monitor.params, "band": trial.band}
 
     def reset(self) -> None:
         self._default_session = Session()
@@ -375,6 +445,8 @@ class MonitoredPolicy(_policy.BasePolicy):
         if why:
             session.episode += 1
             session.calls = 0
+            session.flagged = False
+            session.reported = False
             session.state = self.monitor.init_state() if self._monitor_active else None
         session.episode_id = episode_id
         session.prompt = prompt
@@ -429,7 +501,7 @@ def _public(detector_meta: dict) -> dict:
 
 def _check_request(request: dict) -> None:
     """The safe/* request keys are scalars; anything else is one clear line (not a traceback)."""
-    for key in (wire.RESET, wire.RETURN_FEATURES):
+    for key in (wire.RESET, wire.RETURN_FEATURES, wire.OUTCOME):
         if key in request:
             v = request[key]
             if not (isinstance(v, bool | int | np.bool_ | np.integer) or (isinstance(v, np.ndarray) and v.ndim == 0

@@ -111,6 +111,11 @@ class Args:
     """SAFE detector checkpoint (from `safe-jax train`); omit for collection mode (features only)"""
     alpha: float | None = None
     """CP significance level (default: the checkpoint's)"""
+    online_state: Path | None = None
+    """online calibration: clients report outcomes (safe/outcome) and the band adapts; its state file, loaded
+    if it exists (else started at the checkpoint's band) and saved atomically after every outcome"""
+    online_gamma: float | None = None
+    """step of the band multiplier per outcome (quantile tracking); default 0.2 for a new state, else the file's"""
     on_monitor_error: Literal["flag", "ignore"] = "flag"
     """what `safe/flag` says when the detector cannot run (NaN feature, mismatched detector)"""
     features: tuple[str, ...] | None = None
@@ -135,6 +140,12 @@ class Args:
             raise ConfigError(f"--max-message-mb must be > 0, got {self.max_message_mb}")
         if not self.episode_idle_s >= 0:
             raise ConfigError(f"--episode-idle-s must be >= 0 (0: no idle rule), got {self.episode_idle_s}")
+        if self.online_state is not None and self.detector is None:
+            raise ConfigError("--online-state needs --detector (it adapts the detector's band)")
+        if self.online_gamma is not None and not self.online_gamma > 0:
+            raise ConfigError(f"--online-gamma must be > 0, got {self.online_gamma}")
+        if self.online_gamma is not None and self.online_state is None:
+            raise ConfigError("--online-gamma needs --online-state")
         if self.api_key is None:
             self.api_key = os.environ.get(API_KEY_ENV) or None
         if self.record and _has_records(RECORD_DIR):
@@ -200,6 +211,12 @@ def create_policy(args: Args):
         from safe_jax.monitor import load_monitor
 
         monitor = load_monitor(args.detector, alpha=args.alpha)  # an uncalibrated α: a CheckpointError, here
+    online = None
+    if args.online_state is not None:
+        from openpi_hooks.online_band import OnlineBand
+
+        online = OnlineBand.open(args.online_state, monitor, gamma=args.online_gamma)
+        logging.info("online calibration: %s", online.metadata())
     return MonitoredPolicy(
         create_base_policy(args),
         monitor=monitor,
@@ -209,6 +226,7 @@ def create_policy(args: Args):
         sample_temperature=args.sample_temperature,
         entropy_vocab=args.entropy_vocab,
         episode_idle_s=args.episode_idle_s or None,
+        online=online,
     )
 
 

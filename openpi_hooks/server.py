@@ -71,6 +71,7 @@ class MonitoredPolicyServer(_openpi_server.WebsocketPolicyServer):
         super().__init__(policy, host=host, port=port, metadata={**policy.metadata, **(metadata or {})})
         if not max_message_mb > 0:
             raise ValueError(f"max_message_mb must be > 0, got {max_message_mb}")
+        self._policy_keys = set(policy.metadata) - set(metadata or {})
         self.ready = threading.Event()
         self.port: int | None = port
         self._api_key = api_key or None
@@ -130,7 +131,9 @@ class MonitoredPolicyServer(_openpi_server.WebsocketPolicyServer):
         session = self._policy.new_session()
         session.name = f"connection {conn_id} ({_address(websocket)})"
         loop = asyncio.get_running_loop()
-        await websocket.send(msgpack_numpy.Packer().pack(self._metadata))
+        # the policy's metadata as of now (online calibration state changes), then the server's own entries
+        meta = {**self._policy.metadata, **{k: v for k, v in self._metadata.items() if k not in self._policy_keys}}
+        await websocket.send(msgpack_numpy.Packer().pack(meta))
         prev_total_time = None
         while True:
             try:

@@ -61,6 +61,9 @@ EPISODE_ID = _declare("safe/episode_id", "request", "str", "which episode this c
 RESET = _declare("safe/reset", "request", "bool", "start a fresh detector state at this call, whatever the id")
 RETURN_FEATURES = _declare("safe/return_features", "request", "bool", "also send the features, token statistics "
                            "and samples of this call (the keys marked 'with return_features')")
+OUTCOME = _declare("safe/outcome", "request", "bool", "with --online-state: the outcome of an episode (True: "
+                   "success); sent on the episode's last call, or on the first call of the next one (a call that "
+                   "starts an episode reports the previous one)")
 
 # ----------------------------------------------------------------------------- server -> client (in the reply)
 
@@ -76,6 +79,10 @@ EPISODE = _declare("safe/episode", "reply", "int32 []", "index of the monitor ep
                    "connection (0 first); it grows at an explicit boundary, a prompt change or an idle gap")
 EPISODE_START = _declare("safe/episode_start", "reply", "str", "why this call started an episode ('first call', "
                          "'safe/reset', 'new safe/episode_id', 'prompt changed', 'idle …'); '' when it continues one")
+ONLINE_MULTIPLIER = _declare("safe/online/multiplier", "reply", "float32 []", "with --online-state: the band "
+                             "multiplier w the next episode starts with (1: the checkpoint's band)")
+ONLINE_EPISODES = _declare("safe/online/episodes", "reply", "int32 []", "with --online-state: outcomes observed "
+                           "so far (all connections, across restarts)")
 ERROR = _declare("safe/error", "reply", "str", "why the detector could not run at this call ('' when it ran)")
 FEATURE_PREFIX = _declare("safe/feature/", "reply", "float32 [d]", "with return_features: the aggregated feature "
                    "<name> (one key per configured feature)", store="feature/")
@@ -100,6 +107,8 @@ META_FEATURE_DIMS = _declare("safe/feature_dims", "metadata", "dict[str, int]", 
 META_ON_MONITOR_ERROR = _declare("safe/on_monitor_error", "metadata", "'flag' or 'ignore'", "what safe/flag says "
                                  "when the detector cannot run")
 META_NUM_SAMPLES = _declare("safe/num_samples", "metadata", "int", "K of safe/samples/actions (0: none)")
+META_ONLINE = _declare("safe/online", "metadata", "dict or None", "online calibration (rule, gamma, state file, "
+                       "multiplier, episodes, successes, false_alarms, failures); None without --online-state")
 META_MODEL = _declare("safe/model", "metadata", "str", "the model kind: 'pi0', 'pi05' or 'pi0_fast'")
 
 REQUEST_KEYS = tuple(k.key for k in KEYS if k.direction == "request")

@@ -52,7 +52,7 @@ def test_every_key_is_declared_once_with_a_meaning_and_the_table_lists_it():
     names = [k.key for k in wire.KEYS]
     assert len(names) == len(set(names)) and all(n.startswith(wire.PREFIX) for n in names)
     assert all(k.meaning and k.value for k in wire.KEYS)
-    assert set(wire.REQUEST_KEYS) == {"safe/episode_id", "safe/reset", "safe/return_features"}
+    assert set(wire.REQUEST_KEYS) == {"safe/episode_id", "safe/reset", "safe/return_features", "safe/outcome"}
     table = wire.describe()
     assert all(f"`{n}" in table for n in names) and "`feature/<name>`" in table
     assert table in wire.__doc__
