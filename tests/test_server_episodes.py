@@ -168,6 +168,10 @@ def test_observers_see_every_answered_call_off_the_inference_path(server):
     seen, done = [], threading.Event()
 
     def observer(conn_id, episode, obs, reply, latency_s):
+        # observers run after the reply is sent, so a call of an earlier test's connection can still
+        # arrive here under load: keep only this test's calls (its prompt is used nowhere else)
+        if obs.get("prompt") != "observed":
+            return
         seen.append((conn_id, episode, int(reply["safe/step"]), obs["prompt"], latency_s > 0))
         if len(seen) == 3:
             done.set()
@@ -181,7 +185,7 @@ def test_observers_see_every_answered_call_off_the_inference_path(server):
     finally:
         server._observers.remove(observer)
     assert [s[2] for s in seen] == [0, 1, 2] and len({s[0] for s in seen}) == 1
-    assert all(s[3] == "observed" and s[4] for s in seen)
+    assert all(s[4] for s in seen)
 
 
 def test_the_client_helper_imports_without_openpi_or_jax():
