@@ -144,3 +144,13 @@ def test_official_baseline_variants_are_the_authors_formulas():
     # biased MMD² of single points = 2 − 2k(x, y): k = exp(−d²/2) (paper) vs exp(−d²) (authors)
     assert float(ac._mmd2_rbf(x, y, ac.RBF_BANDWIDTH)) == pytest.approx(2 - 2 * np.exp(-1.0))
     assert float(ac._mmd2_rbf(x, y, ac.OFFICIAL_RBF_BANDWIDTH)) == pytest.approx(2 - 2 * np.exp(-2.0), rel=1e-6)
+
+
+def test_show_preset_prints_the_space_and_marks_what_the_store_has(tmp_path, capsys):
+    from safe_jax import cli
+
+    synthetic.write_store(tmp_path / "s", synthetic.SyntheticConfig(episodes_per_task=4, dim=4))
+    text = cli.main(["evaluate", "--preset", "pi0-libero", "--show-preset", "--store", str(tmp_path / "s")])
+    assert "lr [1e-05, 3e-05, 0.0001, 0.0003, 0.001] x λ [0.001, 0.01, 0.1] = 135 configs" in text
+    assert text.count("[not in store]") == 18 and "[in store]" not in text  # the synthetic feature is none of them
+    assert text in capsys.readouterr().out
