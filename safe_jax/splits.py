@@ -24,6 +24,8 @@ from typing import Literal
 from jaxtyping import Int
 import numpy as np
 
+from safe_jax.errors import SafeJaxError
+
 # Row indices into the rollout batch (jaxtyping; named rather than inline: ruff reads a string
 # inside an annotation as a forward reference, F722).
 Rows = Int[np.ndarray, " rows"]
@@ -55,6 +57,26 @@ class Split:
             "n_eval_seen": int(self.eval_seen.size),
             "n_eval_unseen": int(self.eval_unseen.size),
         }
+
+
+class SplitError(SafeJaxError, ValueError):
+    """A recorded split that does not fit the rollouts it is applied to."""
+
+
+def recorded_split(task_ids: TaskIds, recorded: dict | None) -> Split | None:
+    """The split a checkpoint records (``Split.to_json`` in its metadata), rebuilt on ``task_ids``;
+    None when it records none. A record without a ``rule`` predates the paper's rule (issue 14),
+    so it was made with ``"rng_choice"``: rebuilding it with today's default would silently give
+    other unseen tasks, and calibrate or evaluate on the detector's own training rows."""
+    if not recorded or recorded.get("seed") is None:
+        return None
+    split = task_split(task_ids, int(recorded["seed"]), rule=recorded.get("rule", "rng_choice"))
+    for name in ("seen_tasks", "unseen_tasks"):
+        if name in recorded and list(getattr(split, name)) != list(recorded[name]):
+            raise SplitError(f"the recorded split (seed {split.seed}, rule {split.rule!r}) had {name} "
+                             f"{list(recorded[name])}, but on these rollouts it gives {list(getattr(split, name))}: "
+                             "not the store the detector was trained on")
+    return split
 
 
 def _n_unseen(n_tasks: int, unseen_fraction: float) -> int:

@@ -44,6 +44,22 @@ def _one(scores, lengths, labels, band, **kw):
     return {k: float(np.asarray(v)[0]) for k, v in out.items()}
 
 
+def test_a_checkpoints_recorded_split_is_rebuilt_by_its_own_rule():
+    """calibrate / evaluate --detector / online re-split by what the checkpoint recorded: a record with
+    no rule predates the paper's rule, and today's default would give other unseen tasks."""
+    tasks = np.repeat(np.arange(10), 4)
+    old = splits.task_split(tasks, 0, rule="rng_choice").to_json()
+    del old["rule"]  # as written before issue 14
+    rebuilt = splits.recorded_split(tasks, old)
+    assert rebuilt.rule == "rng_choice" and list(rebuilt.unseen_tasks) == old["unseen_tasks"]
+    assert rebuilt.unseen_tasks != splits.task_split(tasks, 0).unseen_tasks  # the trap it avoids
+    new = splits.task_split(tasks, 1).to_json()
+    assert splits.recorded_split(tasks, new).unseen_tasks == (5, 7, 8)
+    assert splits.recorded_split(tasks, None) is None and splits.recorded_split(tasks, {"rule": "paper"}) is None
+    with pytest.raises(splits.SplitError, match="not the store the detector was trained on"):
+        splits.recorded_split(np.repeat(np.arange(7), 4), new)  # another store: other tasks
+
+
 def test_flag_is_strict_and_t_det_normalisers_are_the_documented_ones():
     band = [1.0, 1.0, 1.0, 1.0]
     # failure 0 touches the band at step 1 (=, not >) and exceeds it at step 2; failure 1 never does.

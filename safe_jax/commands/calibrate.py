@@ -45,11 +45,10 @@ def run(a: Calibrate) -> Path:
     if a.all_successes:
         rows = np.flatnonzero(batch.labels == 0)
     else:
-        split_seed = (det.meta.get("split") or {}).get("seed")
-        if split_seed is None:
+        split = splits.recorded_split(batch.task_ids, det.meta.get("split"))
+        if split is None:
             raise checkpoint.CheckpointError(f"{a.detector} records no task split; pass --all-successes to "
                                              "calibrate on every successful rollout of --store")
-        split = splits.task_split(batch.task_ids, split_seed)
         rows = split.eval_seen[batch.labels[split.eval_seen] == 0]
     if rows.size == 0:
         raise StoreError(f"{a.store} has no successful rollouts to calibrate on"

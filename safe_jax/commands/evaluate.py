@@ -104,11 +104,9 @@ def _evaluate_checkpoint(a: Evaluate) -> dict:
     batch = load_rollouts(a.store, det.feature_name)
     if batch.dim != det.feature_dim:
         raise checkpoint.CheckpointError(f"store feature dim {batch.dim} != detector's {det.feature_dim}")
-    split_seed = (det.meta.get("split") or {}).get("seed")
     parts = {"all": np.arange(batch.num)}
-    if split_seed is not None and str(a.store) == det.meta.get("store"):
-        # a checkpoint whose split records no rule predates issue 14: it was split by the old rule
-        sp = splits.task_split(batch.task_ids, split_seed, rule=det.meta["split"].get("rule", "rng_choice"))
+    sp = splits.recorded_split(batch.task_ids, det.meta.get("split")) if str(a.store) == det.meta.get("store") else None
+    if sp is not None:
         parts = {"seen": sp.eval_seen, "unseen": sp.eval_unseen}
     horizon = metrics.task_min_lengths(batch.lengths, batch.task_ids)
     out = {"detector": str(a.detector), "store": str(a.store), "alpha": det.alpha}

@@ -99,16 +99,15 @@ def run(a: Online) -> dict:
         T = batch.features.shape[1]
         if batch.dim != det.feature_dim:
             raise checkpoint.CheckpointError(f"{path}: store feature dim {batch.dim} != detector's {det.feature_dim}")
-        split_seed = (det.meta.get("split") or {}).get("seed")
-        if split_seed is None or det.bands is None:
+        split = splits.recorded_split(batch.task_ids, det.meta.get("split"))
+        if split is None or det.bands is None:
             raise checkpoint.CheckpointError(f"{path}: no task split or CP band recorded (use safe-jax train)")
         idx = [checks.calibrated_alpha(det.alphas, x) for x in a.alphas]
-        split = splits.task_split(batch.task_ids, split_seed)
         calib = split.eval_seen[batch.labels[split.eval_seen] == 0]
         stream = split.eval_unseen
         sub = batch.subset(stream)
         if sub.labels.min() == sub.labels.max():
-            raise StoreError(f"{path}: the unseen-task stream of split {split_seed} has only "
+            raise StoreError(f"{path}: the unseen-task stream of split {split.seed} has only "
                              f"{'failures' if sub.labels.min() else 'successes'}; FPR and TPR both need both")
         s_cal = evaluate.detector_scores(det.config, det.params, batch, calib)
         s = evaluate.detector_scores(det.config, det.params, batch, stream)
@@ -126,7 +125,7 @@ def run(a: Online) -> dict:
             for i, alpha in enumerate(a.alphas):
                 for o, order in enumerate(orders):
                     for pos, row in enumerate(order):
-                        rows_csv.append([split_seed, alpha, m, o, pos, sub.keys[row] if sub.keys else int(row),
+                        rows_csv.append([split.seed, alpha, m, o, pos, sub.keys[row] if sub.keys else int(row),
                                          int(sub.task_ids[row]), int(sub.labels[row]), int(r.first[i, o, pos]),
                                          float(r.w[i, o, pos]), float(r.running_fpr[i, o, pos])])
     combined = online_replay.combine(per_split)
