@@ -94,6 +94,26 @@ def test_cli_train_calibrate_evaluate(small_store, tmp_path):
     assert (out / "metrics.json").exists() and (out / "scores_unseen.png").stat().st_size > 1000
 
 
+def test_evaluate_a_detector_on_failures_only_reports_tpr_and_says_auc_is_undefined(small_store, tmp_path):
+    """A store of failures only (e.g. to measure TPR) is legitimate: its AUC and TNR are null with the
+    reason, never NaN (which is not JSON), and TPR is reported."""
+    ck = tmp_path / "det"
+    cli.main(["train", "--store", str(small_store), "--out", str(ck), "--epochs", "20", "--lrs", "1e-3",
+              "--l2s", "1e-2"])
+    failures = tmp_path / "failures"
+    writer = store.RolloutWriter(failures)
+    for rec in store.read_manifest(small_store):
+        if not rec["success"]:
+            meta, arrays = store.read_episode(small_store / store.EPISODE_DIR / f"{rec['key']}.npz")
+            writer.write_episode(meta, arrays)
+    out = tmp_path / "ev"
+    res = cli.main(["evaluate", "--store", str(failures), "--detector", str(ck), "--out", str(out)])
+    on_disk = json.loads((out / "metrics.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    assert on_disk == res and set(res) == {"detector", "store", "alpha", "all"}
+    assert res["all"]["auc"] is None and res["all"]["tnr"] is None and "only failures" in res["all"]["undefined"]
+    assert 0 <= res["all"]["tpr"] <= 1
+
+
 def test_cli_demo_writes_table_metrics_and_plots(small_store, tmp_path, capsys):
     out = tmp_path / "demo"
     cli.main(["demo", "--out", str(out), "--data", str(small_store), "--seeds", "0", "1", "--epochs", "30",

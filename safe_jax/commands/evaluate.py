@@ -97,7 +97,7 @@ def run(a: Evaluate):
 
 
 def _evaluate_checkpoint(a: Evaluate) -> dict:
-    from safe_jax import checkpoint, metrics, plots, splits
+    from safe_jax import checkpoint, metrics, plots, report, splits
     from safe_jax.store import load_rollouts
 
     det = checkpoint.load_detector(a.detector)
@@ -116,14 +116,24 @@ def _evaluate_checkpoint(a: Evaluate) -> dict:
         sub = batch.subset(rows)
         s = evaluate.detector_scores(det.config, det.params, batch, rows)
         cp = metrics.cp_metrics(s, sub.mask, sub.lengths, sub.labels, band[None])
-        out[name] = {
+        res = {
             "auc": float(metrics.auc_at_task_horizon(s, sub.mask, sub.labels, horizon[rows])),
             "auc_full": float(metrics.roc_auc(metrics.max_score_until(s, sub.mask), sub.labels)),
             **{k: float(v[0]) for k, v in cp.items()},
         }
+        # A part with one outcome only (e.g. a store of failures, to measure TPR) is legitimate, but
+        # ROC-AUC and the rates of the missing class are undefined: null with the reason, never NaN
+        # (which is not JSON either).
+        n_fail = int(sub.labels.sum())
+        if n_fail in (0, sub.num):
+            missing = ("tnr", "fpr") if n_fail else ("tpr", "t_det")
+            res.update(dict.fromkeys(("auc", "auc_full", "bal_acc", *missing)))
+            res["undefined"] = (f"{name}: only {'failures' if n_fail else 'successes'} ({sub.num} rollouts): "
+                                f"ROC-AUC, bal-acc and {'/'.join(missing)} are undefined")
+        out[name] = {k: (v if not isinstance(v, float) or np.isfinite(v) else None) for k, v in res.items()}
         plots.score_curves(a.out / f"scores_{name}.png", s, sub.lengths, sub.labels, band, alpha=det.alpha,
                            title=f"{det.config.kind} detector on {name} rollouts")
-    (a.out / "metrics.json").write_text(json.dumps(out, indent=1))
+    report.write_text_atomic(a.out / "metrics.json", json.dumps(out, indent=1, allow_nan=False))
     print(json.dumps(out, indent=1))
     return out
 
