@@ -36,6 +36,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 import numpy as np
 
+from safe_jax.errors import SafeJaxError
+
 D1_FRACTION = 0.3
 H_EPS = 1e-8
 QuantileRule = Literal["authors", "conservative"]
@@ -89,6 +91,10 @@ def _band_one_alpha(y1: jax.Array, y2: jax.Array, alpha: jax.Array, quantile: st
     else:
         w = jnp.quantile(r, 1.0 - alpha)  # numpy's default "linear" method, as the authors
     return mu + w * h
+
+
+class CalibrationError(SafeJaxError, ValueError):
+    """The calibration rollouts cannot give a band (too few, empty, non-finite, α out of range)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,13 +167,13 @@ def calibrate(
     alphas = np.atleast_1d(np.asarray(alphas, np.float32))
     n = scores.shape[0]
     if n < 4:
-        raise ValueError(f"functional CP needs at least 4 successful calibration rollouts, got {n}")
+        raise CalibrationError(f"functional CP needs at least 4 successful calibration rollouts, got {n}")
     if np.any((alphas <= 0) | (alphas >= 1)):
-        raise ValueError(f"alphas must lie in (0, 1), got {alphas.tolist()}")
+        raise CalibrationError(f"alphas must lie in (0, 1), got {alphas.tolist()}")
     if np.any(lengths < 1):
-        raise ValueError("every calibration rollout needs at least one step")
+        raise CalibrationError("every calibration rollout needs at least one step")
     if not np.isfinite(scores[np.arange(scores.shape[1])[None] < lengths[:, None]]).all():
-        raise ValueError("calibration scores contain NaN/inf")
+        raise CalibrationError("calibration scores contain NaN/inf")
     T = int(lengths.max()) if length is None else int(length)
     y = pad_with_last(jnp.asarray(scores), jnp.asarray(lengths), T)
     perm = jax.random.permutation(jax.random.key(seed), n)

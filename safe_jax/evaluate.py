@@ -29,6 +29,7 @@ import numpy as np
 from safe_jax import checks, conformal, metrics, presets, splits, training
 from safe_jax import detectors as det_lib
 from safe_jax.detectors import ModelKind
+from safe_jax.errors import SafeJaxError
 from safe_jax.results import CPMetrics, GridPoint, MethodResult, SeedResult
 from safe_jax.store import RolloutBatch
 
@@ -43,6 +44,10 @@ GridLosses = Float[np.ndarray, "g e"]
 DEFAULT_ALPHAS = tuple(float(a) for a in np.round(np.arange(0.01, 0.505, 0.01), 2))  # includes 0.15
 MODEL_NAMES: dict[ModelKind, str] = {"mlp": "SAFE-MLP", "lstm": "SAFE-LSTM"}
 SAFE_GROUP = "SAFE (Ours)"  # the row group of the paper's Table 1
+
+
+class ProtocolError(SafeJaxError, ValueError):
+    """The rollouts cannot run the protocol (a split without both outcomes, too few successes to calibrate)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -153,7 +158,7 @@ def fit_grid(
     labels = tr.labels if labels_override is None else np.asarray(labels_override)
     if labels.min() == labels.max():
         kind_missing = "failures" if labels.max() == 0 else "successes"
-        raise ValueError(f"split seed {split.seed}: the train set has no {kind_missing}; SAFE needs both")
+        raise ProtocolError(f"split seed {split.seed}: the train set has no {kind_missing}; SAFE needs both")
     cfg = det_lib.DetectorConfig(kind=kind, input_dim=batch.dim, hidden=pcfg.hidden)
     g = (pcfg.grid if grid is None else grid).grid(seed_offset=split.seed * 1000)
     res = training.train_grid(cfg, g, tr.features, tr.mask, labels, train_config_for(pcfg, kind), progress=progress,
@@ -231,7 +236,7 @@ def _finish_seed(
     ev = batch.subset(split.eval_seen)
     succ = ev.labels == 0
     if succ.sum() < 4:
-        raise ValueError(f"seed {seed}: only {int(succ.sum())} successful eval-seen rollouts; CP needs >= 4")
+        raise ProtocolError(f"seed {seed}: only {int(succ.sum())} successful eval-seen rollouts; CP needs >= 4")
     by_rule = {
         rule: conformal.calibrate(scores["seen"][succ], ev.lengths[succ], protocol_alphas(pcfg), seed=pcfg.cp_seed,
                                   length=batch.features.shape[1], quantile=rule)
@@ -269,7 +274,7 @@ def search_space(batches: Mapping[str, RolloutBatch], kind: ModelKind, pcfg: Pro
     have = tuple(f for f in space.features if f in batches)
     missing = tuple(f for f in space.features if f not in batches)
     if not have:
-        raise ValueError(f"preset {pcfg.preset}: the store has none of its features {list(space.features)}; "
+        raise ProtocolError(f"preset {pcfg.preset}: the store has none of its features {list(space.features)}; "
                          f"it has {list(batches)}")
     return have, SafeGrid(lrs=space.lrs, l2s=space.l2s, init_seeds=pcfg.grid.init_seeds), missing
 

@@ -96,7 +96,7 @@ def task_split(
     task_ids = np.asarray(task_ids)
     tasks = np.unique(task_ids)
     if tasks.size < 2:
-        raise ValueError(f"a seen/unseen split needs at least 2 tasks, the data has {tasks.size}")
+        raise SplitError(f"a seen/unseen split needs at least 2 tasks, the data has {tasks.size}")
     n_unseen = _n_unseen(tasks.size, unseen_fraction)
     if rule == "paper":
         rs = np.random.RandomState(seed)
