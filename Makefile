@@ -17,7 +17,7 @@ export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS ?= 0
 export JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES ?= -1
 
-.PHONY: demo test test-fast venv-core venv-all sysdeps clean
+.PHONY: demo test test-fast lint venv-core venv-all sysdeps clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -45,9 +45,12 @@ venv-all: $(VENV)/.all
 demo: $(VENV)/.core
 	$(BIN)/safe-jax demo --out runs/demo
 
-# Everything, the slow end-to-end tests included (what CI runs).
-test: $(VENV)/.all
+# Everything, the slow end-to-end tests included (what CI runs); a lint error fails it too.
+test: $(VENV)/.all lint
 	$(BIN)/python -m pytest -m "slow or not slow" --durations=15 $(PYTEST_ARGS)
+
+lint: $(VENV)/.all
+	$(BIN)/ruff check .
 
 # The default run without the slow end-to-end tests (the development loop).
 test-fast: $(VENV)/.all

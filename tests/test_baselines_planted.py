@@ -36,7 +36,7 @@ def test_every_table_row_has_a_planted_test():
     assert set(SIGNAL_OF) == set(registry.BY_KEY)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _batch(signal: str, planted_on: bool):
     return planted.planted_batch(signal=STRENGTH[signal], plant=(signal,) if planted_on else (), n_tasks=8, per_task=10)
 

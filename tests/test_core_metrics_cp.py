@@ -112,8 +112,8 @@ def test_false_positive_rate_is_controlled_on_exchangeable_successes():
         y += rng.normal(scale=2.0, size=(n_cal + n_test, 1))  # per-rollout offsets: extremes matter
         lengths = np.full(n_cal + n_test, T)
         b = conformal.calibrate(y[:n_cal], lengths[:n_cal], alphas, seed=d)
-        first = np.stack([np.asarray(conformal.first_flag(jnp.asarray(y[n_cal:]), jnp.ones((n_test, T), bool), b.upper[i]))
-                          for i in range(alphas.size)])
+        test, valid = jnp.asarray(y[n_cal:]), jnp.ones((n_test, T), bool)
+        first = np.stack([np.asarray(conformal.first_flag(test, valid, b.upper[i])) for i in range(alphas.size)])
         fprs[d] = (first >= 0).mean(axis=1)
     mean_fpr = fprs.mean(axis=0)
     # Split CP with n2 = 42: FPR ≈ α up to O(1/n2) from the interpolated quantile; tolerance 0.03
