@@ -22,7 +22,6 @@ import platform
 import queue as queue_lib
 import signal
 import sys
-import tempfile
 import time
 from typing import Literal
 
@@ -31,7 +30,7 @@ import numpy as np
 from libero_runner import suites
 from libero_runner.policies import PolicySpec, PolicyUnreachable, make_policy
 from libero_runner.rollout import EpisodeResult, Protocol, run_episode
-from safe_jax import wire
+from safe_jax import atomic, wire
 from safe_jax.errors import SafeJaxError
 from safe_jax.store import RolloutWriter, StoreError, episode_key, read_manifest
 
@@ -230,17 +229,8 @@ def _write_video(root: Path, key: str, frames: list[np.ndarray], fps: float) -> 
         return None
     import imageio.v2 as imageio
 
-    videos = root / "videos"
-    videos.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=videos, prefix=f".{key}.", suffix=".mp4")
-    os.close(fd)
-    try:
+    with atomic.replacing(root / "videos" / f"{key}.mp4", suffix=".mp4") as tmp:  # imageio picks the codec by suffix
         imageio.mimwrite(tmp, frames, fps=fps, macro_block_size=1)
-        os.chmod(tmp, 0o644)  # mkstemp makes it owner-only
-        os.replace(tmp, videos / f"{key}.mp4")
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return f"videos/{key}.mp4"
 
 

@@ -25,12 +25,10 @@ its outcome) and the save/load pair; ``docs/online.md`` spells out the calls.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import os
 from pathlib import Path
-import tempfile
 from typing import Literal
 
 import jax
@@ -38,7 +36,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 import numpy as np
 
-from safe_jax import conformal
+from safe_jax import atomic, conformal
 from safe_jax.errors import SafeJaxError
 
 Rule = Literal["aci", "quantile"]
@@ -273,24 +271,8 @@ def save_state(path: str | os.PathLike, cfg: OnlineConfig, parts: BandParts, sta
     path = Path(path)
     header = {"format": STATE_FORMAT, "config": dataclasses.asdict(cfg), "meta": meta or {}}
     arrays = {k: np.asarray(v) for k, v in {**_fields(parts), **_fields(state)}.items()}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, header=np.asarray(json.dumps(header)), **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    dfd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
-    return path
+    return atomic.write_bytes(path, lambda f: np.savez(f, header=np.asarray(json.dumps(header)), **arrays),
+                              sync_dir=True)
 
 
 def _fields(x) -> dict:

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from safe_jax import metrics, plots
+from safe_jax import atomic, metrics, plots
 from safe_jax.results import MeanStd, MethodResult
 from safe_jax.store import RolloutBatch, json_default
 from safe_jax.synthetic import is_synthetic
@@ -153,7 +153,7 @@ def write_report(
                   f"task splits '{proto.get('split_rule', 'paper')}', CP band '{proto.get('cp_quantile', 'authors')}' "
                   f"quantile.\n")
         table += coverage_table(rows, alpha=alpha) + search_table(rows)
-    write_text_atomic(out / "table.md", table)
+    atomic.write_text(out / "table.md", table)
     pngs = []
     horizon = metrics.task_min_lengths(batch.lengths, batch.task_ids)
     for name, seeds in results.artefacts.items():
@@ -190,15 +190,8 @@ def write_report(
         "methods": {name: row.to_json() for name, row in rows.items()},
         "plots": [p.name for p in pngs],
     }
-    write_text_atomic(out / "metrics.json", json.dumps(payload, indent=1, default=_default))
+    atomic.write_text(out / "metrics.json", json.dumps(payload, indent=1, default=_default))
     return payload
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Readers see the old file or the new one, never half of one."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _default(o):

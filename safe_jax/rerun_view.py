@@ -20,17 +20,15 @@ and scrub them together::
 from __future__ import annotations
 
 from collections.abc import Sequence
-import contextlib
 import dataclasses
 import json
 import os
 from pathlib import Path
-import tempfile
 from typing import Any
 
 import numpy as np
 
-from safe_jax import conformal
+from safe_jax import atomic, conformal
 from safe_jax.store import StoreError, episode_path, read_episode, read_manifest
 
 APPLICATION_ID = "safe-jax"
@@ -224,14 +222,11 @@ def write_view(store: str | os.PathLike, save: str | os.PathLike, *, detector: s
         raise StoreError(f"{save} exists; pass --overwrite to replace it")
     trs = traces(store, detector=detector, episodes=episodes, alpha=alpha)
     frames = {tr.key: video_frames(store, tr.meta) for tr in trs}  # read (and checked) before writing anything
-    save.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=save.parent, prefix=f".{save.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic.replacing(save) as tmp:
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"view:{Path(store).resolve()}")
         rr.set_log_time_enabled(False, recording=rec)  # a view of stored data: its content, not when it was made
         layout = blueprint(trs[0].key, camera=frames[trs[0].key] is not None) if trs else None
-        rec.save(tmp, default_blueprint=layout)
+        rec.save(str(tmp), default_blueprint=layout)
         rec.send_recording_name(f"safe-jax view {Path(store).name}")
         rec.log("/", rr.TextDocument(json.dumps({"store": str(store), "episodes": len(trs),
                                                  "source": trs[0].source if trs else None})), static=True)
@@ -239,12 +234,6 @@ def write_view(store: str | os.PathLike, save: str | os.PathLike, *, detector: s
             log_episode(rec, tr, frames[tr.key], jpeg_quality=jpeg_quality)
         rec.flush()
         rec.disconnect()
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, save)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
     return trs
 
 

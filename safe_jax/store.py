@@ -24,18 +24,17 @@ self-describing). Only numpy and json are needed to write a store; see README "R
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
-import contextlib
 import dataclasses
 import json
 import os
 from pathlib import Path
 import re
-import tempfile
 from typing import Any
 
 from jaxtyping import Bool, Float, Int
 import numpy as np
 
+from safe_jax import atomic
 from safe_jax.errors import SafeJaxError
 
 SCHEMA_VERSION = 1
@@ -76,24 +75,6 @@ def _validate_episode(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray])
         raise StoreError(f"'actions' must be [T, H, a], got {np.asarray(arrays['actions']).shape}")
 
 
-def _atomic_write_bytes(path: Path, write_fn) -> None:
-    """Write via a temp file in the same directory, fsync, then rename: a crash leaves either
-    the old state or the complete new file, never a partial one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write_fn(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a store is data other users read
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
 class RolloutWriter:
     """Appends finished episodes to a store. Safe to resume: ``done_keys()`` lists what is on disk.
 
@@ -111,7 +92,7 @@ class RolloutWriter:
         self._sweep_temp_files()
 
     def _sweep_temp_files(self) -> None:
-        """Remove what writers killed mid-write left (``.KEY.npz.*.tmp``, see _atomic_write_bytes):
+        """Remove what writers killed mid-write left (``.KEY.npz.*.tmp``, see safe_jax.atomic):
         never a complete episode, and one writer per store means none is in flight now."""
         for p in (self.root / EPISODE_DIR).glob(".*.npz.*.tmp"):
             if p.is_file() and not p.is_symlink():
@@ -137,7 +118,7 @@ class RolloutWriter:
         payload["__meta__"] = np.array(meta_json)
         path = self.root / EPISODE_DIR / f"{key}.npz"
         try:
-            _atomic_write_bytes(path, lambda f: np.savez_compressed(f, **payload))
+            atomic.write_bytes(path, lambda f: np.savez_compressed(f, **payload))
             with open(self.root / MANIFEST, "a", encoding="utf-8") as f:
                 f.write(meta_json + "\n")
                 f.flush()

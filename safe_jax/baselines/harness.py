@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from safe_jax import conformal, evaluate, metrics, splits
+from safe_jax import atomic, conformal, evaluate, metrics, splits
 from safe_jax.baselines import registry
 from safe_jax.baselines.common import cumsum_scores
 from safe_jax.results import CPMetrics, GridPoint, MeanStd, MethodResult, SeedResult
@@ -320,11 +320,10 @@ def _jsonable(o):
 
 def save_report(results: BaselineRun, out_dir: str | Path) -> dict[str, Path]:
     """``results.json`` (NaN as null), ``table.md`` and ``cp_curves.png`` under ``out_dir``."""
-    from safe_jax.report import write_text_atomic  # report imports matplotlib: only when writing one
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"json": out / "results.json", "table": out / "table.md", "plot": out / "cp_curves.png"}
-    write_text_atomic(paths["json"], json.dumps(_jsonable(results.to_json()), indent=1, allow_nan=False))
-    write_text_atomic(paths["table"], format_table(results))
+    atomic.write_text(paths["json"], json.dumps(_jsonable(results.to_json()), indent=1, allow_nan=False))
+    atomic.write_text(paths["table"], format_table(results))
     plot_cp_curves(results, paths["plot"])
     return paths

@@ -97,7 +97,7 @@ def run(a: Evaluate):
 
 
 def _evaluate_checkpoint(a: Evaluate) -> dict:
-    from safe_jax import checkpoint, metrics, plots, report, splits
+    from safe_jax import atomic, checkpoint, metrics, plots, splits
     from safe_jax.store import load_rollouts
 
     det = checkpoint.load_detector(a.detector)
@@ -133,7 +133,7 @@ def _evaluate_checkpoint(a: Evaluate) -> dict:
         out[name] = {k: (v if not isinstance(v, float) or np.isfinite(v) else None) for k, v in res.items()}
         plots.score_curves(a.out / f"scores_{name}.png", s, sub.lengths, sub.labels, band, alpha=det.alpha,
                            title=f"{det.config.kind} detector on {name} rollouts")
-    report.write_text_atomic(a.out / "metrics.json", json.dumps(out, indent=1, allow_nan=False))
+    atomic.write_text(a.out / "metrics.json", json.dumps(out, indent=1, allow_nan=False))
     print(json.dumps(out, indent=1))
     return out
 

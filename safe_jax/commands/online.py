@@ -5,18 +5,15 @@ successes, TPR, T-det, the table and a running-FPR plot."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-import contextlib
 import csv
 import dataclasses
 import io
 import json
-import os
 from pathlib import Path
-import tempfile
 
 import tyro
 
-from safe_jax import checks
+from safe_jax import atomic, checks
 from safe_jax.errors import ConfigError
 
 DEFAULT_METHOD = "quantile"  # chosen on the shifted synthetic streams (benchmarks/online_evidence.sh, docs/online.md)
@@ -62,20 +59,6 @@ class Online:
         for name, g in (("--gamma-aci", self.gamma_aci), ("--gamma-quantile", self.gamma_quantile)):
             if not isinstance(g, int | float) or not 0.0 <= float(g) < 10.0:
                 raise ConfigError(f"{name} must be a number in [0, 10), got {g}")
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def run(a: Online) -> dict:
@@ -139,11 +122,11 @@ def run(a: Online) -> dict:
     w.writerow(["split", "alpha", "method", "order", "position", "episode", "task", "label", "first_flag", "w",
                 "running_fpr"])
     w.writerows(rows_csv)
-    _write_atomic(a.out / "episodes.csv", buf.getvalue())
+    atomic.write_text(a.out / "episodes.csv", buf.getvalue())
     summary = {**online_replay.to_json(combined, a.alphas), "splits": splits_json, "note": note,
                "default_method": DEFAULT_METHOD}
-    _write_atomic(a.out / "summary.json", json.dumps(summary, indent=2, allow_nan=True))
-    _write_atomic(a.out / "table.md", online_replay.table(combined, a.alphas, note=note))
+    atomic.write_text(a.out / "summary.json", json.dumps(summary, indent=2, allow_nan=True))
+    atomic.write_text(a.out / "table.md", online_replay.table(combined, a.alphas, note=note))
     plot = a.plot or a.out / "running_fpr.png"
     online_replay.plot_running_fpr(plot, per_split, a.alphas, list(combined),
                                    title=f"online calibration, streams of {store_names}", note=note)

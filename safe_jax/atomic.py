@@ -1,0 +1,61 @@
+"""Atomic file writes: a reader, or a process killed at any instant, sees the old file or the
+complete new one, never half of one.
+
+The one mechanism every writer of the project uses (episode files, reports, online-calibration
+state, Rerun recordings, videos): write a temp file in the target's own directory (so the
+rename cannot cross file systems), fsync it, ``os.replace`` it over the target, and on any
+failure remove the temp file. Temp names start with ``.<name>.`` and end in ``.tmp`` (or the
+caller's suffix), so a reader that lists ``*.npz`` / ``*.json`` never sees one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+import contextlib
+import os
+from pathlib import Path
+import tempfile
+from typing import BinaryIO
+
+# mkstemp creates 0600; what we write is data other users of the machine read.
+FILE_MODE = 0o644
+
+
+@contextlib.contextmanager
+def replacing(path: str | os.PathLike, *, suffix: str = ".tmp", sync_dir: bool = False) -> Iterator[Path]:
+    """A temp path beside ``path`` for a writer that wants a file name (e.g. a library that saves
+    to a path); when the block ends without an error the file is fsynced and renamed over ``path``,
+    otherwise it is removed. ``sync_dir`` also fsyncs the directory, so the rename itself survives
+    a power loss (not only a killed process)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.chmod(tmp, FILE_MODE)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    if sync_dir:
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+
+
+def write_bytes(path: str | os.PathLike, write: Callable[[BinaryIO], object], *, sync_dir: bool = False) -> Path:
+    """``write(f)`` into a binary file that replaces ``path`` atomically."""
+    with replacing(path, sync_dir=sync_dir) as tmp, open(tmp, "wb") as f:
+        write(f)
+    return Path(path)
+
+
+def write_text(path: str | os.PathLike, text: str, *, sync_dir: bool = False) -> Path:
+    """``text`` (UTF-8) as the new content of ``path``, atomically."""
+    return write_bytes(path, lambda f: f.write(text.encode("utf-8")), sync_dir=sync_dir)
