@@ -14,6 +14,15 @@ T_task, the task's shortest rollout. A monitor is worth most when it alarms *ear
 
 Pure jnp, static shapes (pad + mask): rollouts are rows of ``scores [n, t]`` with ``mask``; failure
 modes are integer ids ``[n]`` (``-1`` = no mode, e.g. unlabelled), ``num_modes`` static.
+
+Not yet in the evaluation tables (issue 15). How they join: per split and method, encode each
+rollout's ``failure_mode`` / ``failure_event_call`` meta with :func:`encode_modes` (the caller
+passes the mode list, so the core names no simulator); beside each seed's CP block add
+``auc_fraction_{seen,unseen}`` (:func:`auc_at_fractions` at :data:`FRACTIONS`, the headline's
+horizon), ``auc_call_*`` (:func:`auc_at_calls` at :data:`CALLS`) and, at the operating α's band
+row, :func:`early_cp_metrics`' per-mode flag rate and lead time (seconds per call = replan steps /
+20 Hz in LIBERO); summarise mean ± std over splits skipping NaN; table.md gets AUC columns at
+25/50/75/100 % of T_task and a methods × failure-mode table.
 """
 
 from __future__ import annotations
