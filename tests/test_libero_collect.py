@@ -56,8 +56,13 @@ def assert_same_store(a, b):
             np.testing.assert_array_equal(ca[k][1][name], cb[k][1][name], err_msg=f"{k}:{name}")
 
 
-def assert_store_clean(root):
+def assert_store_clean(root, *, killed_mid_write: bool = False):
+    """Every episode file is complete; no temp file is left. Right after a kill -9 the writer may
+    have died inside an atomic write: its hidden ``.KEY.npz.*.tmp`` may remain (nothing can remove
+    it), but never a partial ``KEY.npz``; the next writer sweeps it (checked after the resume)."""
     leftovers = [p.name for p in (Path(root) / "episodes").iterdir() if not p.name.endswith(".npz")]
+    if killed_mid_write:
+        leftovers = [n for n in leftovers if not (n.startswith(".") and n.endswith(".tmp"))]
     assert leftovers == [], f"temporary files left behind: {leftovers}"
     for p in (Path(root) / "episodes").glob("*.npz"):
         store.read_episode(p)  # raises on a corrupt file
@@ -371,7 +376,7 @@ def test_kill9_then_resume_equals_an_uninterrupted_run(tmp_path, workers):
     while any(Path(f"/proc/{k}").exists() and "zombie" not in Path(f"/proc/{k}/status").read_text() for k in kids):
         assert time.monotonic() < deadline, f"orphaned workers {kids}"
         time.sleep(0.1)
-    assert_store_clean(out)
+    assert_store_clean(out, killed_mid_write=True)
     r = run_cli(*FAKE_CLI, "--out", str(out), "--workers", str(workers))
     assert r.returncode == 0, r.stderr
     assert f"{n_killed} already there" in r.stderr

@@ -229,7 +229,7 @@ def test_kill9_of_the_driver_then_rerun_equals_an_uninterrupted_run(tmp_path, ra
     first = store.read_manifest(out)
     n_killed = len(first)
     assert 3 <= n_killed < 18, "the kill must land mid-collection"
-    assert_store_clean(out)
+    assert_store_clean(out, killed_mid_write=True)  # the rerun below must sweep what the kill left
     # Ray ends a dead driver's workers: nothing keeps simulating for a store nobody writes
     pids = {r["worker_pid"] for r in first}
     deadline = time.monotonic() + 60
