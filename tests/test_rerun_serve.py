@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
@@ -12,28 +11,20 @@ import pytest
 pytest.importorskip("rerun")
 pytest.importorskip("openpi")
 
-import jax.numpy as jnp  # noqa: E402
 
 pytest.importorskip("openpi_client")
 
 from openpi_client import websocket_client_policy  # noqa: E402
 
+# the same planted detector as the logger's own tests (a band no score reaches before call FLAG_AT)
+from test_rerun_log import FLAG_AT, _planted_monitor  # noqa: E402
+
 from openpi_hooks import rerun_log, tiny  # noqa: E402
 from openpi_hooks.policy import MonitoredPolicy  # noqa: E402
 from openpi_hooks.server import MonitoredPolicyServer, serve_in_thread  # noqa: E402
-from safe_jax import monitor as monitor_lib  # noqa: E402
 from safe_jax import wire  # noqa: E402
 from safe_jax.rerun_view import read_columns  # noqa: E402
 
-FEATURE = "pi0/pre_velocity:hori=mean,diff=last"
-FLAG_AT = 2
-
-
-def _planted_monitor():
-    """A random detector under a band that no score reaches before call FLAG_AT and every score after."""
-    mon = monitor_lib.Monitor.random(FEATURE, 64, kind="mlp", seed=1, band_len=8, hidden=16)
-    band = np.where(np.arange(8) < FLAG_AT, 1e30, -1e30).astype(np.float32)
-    return dataclasses.replace(mon, params={**mon.params, "band": jnp.asarray(band)})
 CALLS = 5
 
 
