@@ -87,6 +87,19 @@ def _cp(seen: RolloutBatch, s_seen: np.ndarray, unseen: RolloutBatch, s_unseen: 
     return CPMetrics.from_arrays(bands.alphas, m)
 
 
+@dataclasses.dataclass(frozen=True)
+class SelectedScores:
+    """One split's selected config and its per-step scores ``[n, T]`` (each batch's own T) on
+    eval-seen, eval-unseen and every extra eval batch, in the order given: what another evaluation
+    (:mod:`safe_jax.axes`) needs to measure the baseline on rollouts outside the store."""
+
+    seed: int
+    config: dict
+    seen: np.ndarray
+    unseen: np.ndarray
+    extra: tuple[np.ndarray, ...]
+
+
 def evaluate_method(
     method: registry.Baseline,
     batches: Mapping[str, RolloutBatch],
@@ -96,37 +109,56 @@ def evaluate_method(
     opts: registry.BaselineOptions,
 ) -> SeedResult:
     """One method on one split: grid search on eval-seen, report eval-unseen + CP curves."""
+    return evaluate_selected(method, batches, split, t_task, alphas, opts)[0]
+
+
+def evaluate_selected(
+    method: registry.Baseline,
+    batches: Mapping[str, RolloutBatch],
+    split: splits.Split,
+    t_task: np.ndarray,
+    alphas: Sequence[float],
+    opts: registry.BaselineOptions,
+    extra_evals: Sequence[Mapping[str, RolloutBatch]] = (),
+) -> tuple[SeedResult, SelectedScores]:
+    """:func:`evaluate_method`, and the selected config's scores. ``extra_evals`` (each {feature: batch},
+    the same features as ``batches``) are scored in the same ``score_grid`` call as eval-seen/unseen
+    (one fit) and never take part in the selection."""
     ref = next(iter(batches.values()))
     feats = batches if method.uses_features else {ref.feature_name: ref}
     seen_ref, unseen_ref = ref.subset(split.eval_seen), ref.subset(split.eval_unseen)
-    configs, seen_scores, unseen_scores = [], [], []
+    configs, seen_scores, unseen_scores, extra_scores = [], [], [], []
     for fname, b in feats.items():
         evals = [b.subset(split.eval_seen), b.subset(split.eval_unseen)]
-        scored = method.score_grid(b.subset(split.train), evals, opts)
-        for cfg, (s_seen, s_unseen) in scored:
+        extra = [x[fname] if method.uses_features else next(iter(x.values())) for x in extra_evals]
+        scored = method.score_grid(b.subset(split.train), evals + extra, opts)
+        for cfg, (s_seen, s_unseen, *s_extra) in scored:
             for cs in (False, True) if method.cumsum else (None,):
                 c = dict(cfg)
                 if len(batches) > 1 and method.uses_features:
                     c["feature"] = fname
                 if cs is None:
-                    a, u = s_seen, s_unseen
+                    a, u, x = s_seen, s_unseen, s_extra
                 else:
                     c["cumsum"] = cs
                     rm = opts.flavour == "official"  # the authors' "cumsum" is a running mean
                     a = cumsum_scores(s_seen, seen_ref.mask, running_mean=rm) if cs else s_seen
                     u = cumsum_scores(s_unseen, unseen_ref.mask, running_mean=rm) if cs else s_unseen
+                    x = [cumsum_scores(v, e.mask, running_mean=rm) if cs else v for v, e in zip(s_extra, extra,
+                                                                                                 strict=True)]
                 if not (np.isfinite(a).all() and np.isfinite(u).all()):
                     raise FloatingPointError(f"{method.key} {c}: non-finite scores")
                 configs.append(c)
                 seen_scores.append(a)
                 unseen_scores.append(u)
+                extra_scores.append(tuple(x))
     h_seen, h_unseen = t_task[split.eval_seen], t_task[split.eval_unseen]
     seen_auc = np.asarray(_aucs(jnp.asarray(np.stack(seen_scores)), seen_ref.mask, seen_ref.labels, h_seen))
     best = int(np.argmax(np.where(np.isfinite(seen_auc), seen_auc, -np.inf)))
     unseen_auc = float(
         metrics.auc_at_task_horizon(jnp.asarray(unseen_scores[best]), unseen_ref.mask, unseen_ref.labels, h_unseen)
     )
-    return SeedResult(
+    result = SeedResult(
         seed=split.seed,
         config=configs[best],
         auc_seen=float(seen_auc[best]),
@@ -135,6 +167,7 @@ def evaluate_method(
         cp_unseen=_cp(seen_ref, seen_scores[best], unseen_ref, unseen_scores[best], alphas, split.seed),
         split=split.to_json(),
     )
+    return result, SelectedScores(split.seed, configs[best], seen_scores[best], unseen_scores[best], extra_scores[best])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,6 +181,10 @@ class BaselineRun:
     alpha: float
     splits: tuple[Mapping, ...]  # splits.Split.to_json() per seed
     methods: Mapping[str, MethodResult]
+    # with run_baselines(extra_evals=...): per method key, each seed's selected scores (arrays, not
+    # in to_json); a method that runs on the store but not on an extra batch is in extra_missing
+    selected: Mapping[str, tuple[SelectedScores, ...]] = dataclasses.field(default_factory=dict, compare=False)
+    extra_missing: Mapping[str, str] = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict:
         return {
@@ -167,9 +204,14 @@ def run_baselines(
     options: registry.BaselineOptions | None = None,
     log: Callable[[str], None] | None = print,
     split_rule: splits.SplitRule = "paper",
+    extra_evals: Sequence[RolloutBatch | Mapping[str, RolloutBatch]] | None = None,
 ) -> BaselineRun:
     """Every selected baseline over every seed's task split (``split_rule``: see :mod:`safe_jax.splits`);
     see the module docstring.
+
+    ``extra_evals`` (other rollouts, e.g. perturbed suites; each with the same features as ``batch``):
+    every method is also scored on them at its selected config (:attr:`BaselineRun.selected`); a method
+    that cannot run on one of them (``why_not``) still gets its row, and its reason in ``extra_missing``.
 
     ``alpha`` (default :data:`DEFAULT_ALPHA`) is the operating point of the rows' summaries; it
     is added to ``alphas`` if not already calibrated there. A method that does not apply to the
@@ -182,7 +224,10 @@ def run_baselines(
     ref.require_both_classes("baseline evaluation")
     t_task = metrics.task_min_lengths(ref.lengths, ref.task_ids)
     split_list = [splits.task_split(ref.task_ids, int(s), rule=split_rule) for s in seeds]
-    rows = {}
+    extras = [_as_feature_dict(x) for x in extra_evals or ()]
+    if any(set(x) != set(batches) for x in extras):
+        raise ValueError(f"every extra eval batch needs the features {sorted(batches)}")
+    rows, selected, extra_missing = {}, {}, {}
     for m in registry.select(methods):
         common = {"needs_samples": m.needs_samples, "search_grid": m.full_grid}
         reason = m.why_not(ref)
@@ -192,17 +237,26 @@ def run_baselines(
                 log(f"{m.name}: {NOT_APPLICABLE} ({reason})")
             continue
         t0 = time.perf_counter()
-        per_seed = []
+        per_seed, kept = [], []
+        why_extra = next((r for x in extras if (r := m.why_not(next(iter(x.values())))) is not None), None)
+        if why_extra is not None:
+            extra_missing[m.key] = why_extra
         for sp in split_list:
             sub_opts = dataclasses.replace(options, seed=options.seed + sp.seed)
-            per_seed.append(evaluate_method(m, batches, sp, t_task, alphas, sub_opts))
+            res, sel = evaluate_selected(m, batches, sp, t_task, alphas, sub_opts,
+                                         extras if why_extra is None else ())
+            per_seed.append(res)
+            kept.append(sel)
+        if extra_evals is not None and why_extra is None:
+            selected[m.key] = tuple(kept)
         row = MethodResult.of(m.name, m.key, m.group, per_seed, alpha, seconds=time.perf_counter() - t0, **common)
         rows[m.key] = row
         if log:
             log(f"{m.name}: seen {_pm(row.summary.auc_seen)}  unseen {_pm(row.summary.auc_unseen)}  "
                 f"({row.seconds:.1f} s)")
     return BaselineRun(features=tuple(batches), seeds=tuple(int(s) for s in seeds), alphas=alphas, alpha=alpha,
-                       splits=tuple(s.to_json() for s in split_list), methods=rows)
+                       splits=tuple(s.to_json() for s in split_list), methods=rows, selected=selected,
+                       extra_missing=extra_missing)
 
 
 def add_rows(results: BaselineRun, key: str, name: str, group: str, per_seed: Sequence[SeedResult]) -> BaselineRun:
