@@ -15,6 +15,14 @@ import jax.numpy as jnp
 from jaxtyping import ArrayLike, Bool, Float, Int
 import numpy as np
 
+from safe_jax.errors import SafeJaxError
+
+
+class BaselineInputError(SafeJaxError, ValueError):
+    """A baseline's input arrays are missing from the store or malformed (one line: what is needed, how
+    to collect it)."""
+
+
 # Shapes shared by the baseline scorers (jaxtyping; n rollouts, t steps, m compacted train steps,
 # e compacted eval steps, d feature dim, k samples, h chunk horizon, a action dim, g configs).
 # Named rather than inline: ruff reads a string inside an annotation as a forward reference (F722).

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 import functools
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -173,12 +174,23 @@ def pca_kmeans_scores(
     seed: int = 0,
     iters: int = 50,
     chunk: int = DEFAULT_CHUNK,
+    project_with: Literal["own", "success"] = "own",
 ) -> GridEvalScores:
     """Distance to the nearest k-means centre in PCA space, succ minus fail, per (dim, clusters).
 
-    Each side gets **its own** PCA (fit on that side's steps) and its own clusters, and an eval
-    step is projected with the PCA of the side it is compared against. A PCA dim above the
-    feature dim is clipped to it. Returns ``[len(grid), M_eval]``."""
+    Each side gets **its own** PCA (fit on that side's steps) and its own clusters. With
+    ``project_with="own"`` (the paper) an eval step is projected with the PCA of the side it is
+    compared against. A PCA dim above the feature dim is clipped to it. Returns ``[len(grid), M_eval]``.
+
+    ``project_with="success"`` reproduces **a defect of the authors' code** (``--baselines-as
+    official``): the eval step is projected with the *success* side's PCA only, and that projection
+    is compared with the failure side's centres too, although those live in the failure PCA's
+    coordinates. The two bases differ in mean, subspace and the sign of each axis, so the failure
+    distance is not a distance to the failure clusters. It is here only so their table can be
+    reproduced; the signs follow scikit-learn's PCA (≥ 1.5: each component's largest-magnitude
+    loading positive), which the authors' numbers depend on."""
+    if project_with not in ("own", "success"):
+        raise ValueError(f"project_with must be 'own' or 'success', got {project_with!r}")
     _check_sides(train_side)
     x = jnp.asarray(train_x, jnp.float32)
     counts = np.bincount(np.asarray(train_side, dtype=np.int64), minlength=2)
@@ -187,7 +199,8 @@ def pca_kmeans_scores(
     eigs = []
     for s in range(2):  # the eigendecomposition is shared by every (dim, clusters) of the grid
         mu, cov = _weighted_mean_cov(x, jnp.asarray(w[s]))
-        eigs.append((mu, jnp.linalg.eigh(cov)[1]))
+        vecs = jnp.linalg.eigh(cov)[1]
+        eigs.append((mu, _sklearn_signs(vecs) if project_with == "success" else vecs))
     ex = np.asarray(eval_x, np.float32)
     out = []
     for dim, n_clusters in grid:  # each config has its own static shapes: no vmap across them
@@ -199,11 +212,19 @@ def pca_kmeans_scores(
                       dim=dim, n_clusters=int(n_clusters), iters=iters)
             for s in range(2)
         ]
-        mu = jnp.stack([e[0] for e in eigs])
-        basis = jnp.stack([f[0] for f in fits])
+        own = [0, 1] if project_with == "own" else [0, 0]  # which side's PCA projects for each comparison
+        mu = jnp.stack([eigs[s][0] for s in own])
+        basis = jnp.stack([fits[s][0] for s in own])
         centers = jnp.stack([f[1] for f in fits])
         out.append(map_chunks(_pca_kmeans_rows, ex, mu, basis, centers, chunk=chunk))
     return np.stack(out)
+
+
+def _sklearn_signs(vecs: jnp.ndarray) -> jnp.ndarray:
+    """Eigenvectors (columns) flipped so each one's largest-magnitude entry is positive: the sign a
+    scikit-learn PCA gives its components, which matters only when two PCA bases are mixed."""
+    big = jnp.take_along_axis(vecs, jnp.argmax(jnp.abs(vecs), axis=0)[None], axis=0)[0]
+    return vecs * jnp.where(big < 0, -1.0, 1.0).astype(vecs.dtype)
 
 
 def _pca_kmeans_rows(rows, mu, basis, centers):  # [c, D] -> [c]

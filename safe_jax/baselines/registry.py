@@ -21,12 +21,22 @@ from safe_jax.baselines import embedding as emb
 from safe_jax.baselines import learned_ood as ood
 from safe_jax.baselines import sample_consistency as sc
 from safe_jax.baselines import token_uncertainty as tu
-from safe_jax.baselines.common import DEFAULT_CHUNK, compact, concat_evals, split_scatter, step_side
+from safe_jax.baselines.common import (
+    DEFAULT_CHUNK,
+    BaselineInputError,
+    compact,
+    concat_evals,
+    split_scatter,
+    step_side,
+)
 from safe_jax.store import RolloutBatch
 
 TOKEN_LOGPROB, TOKEN_ENTROPY, TOKEN_MASK = "token/logprob", "token/entropy", "token/mask"
+# the authors' token statistics (softmax over the FAST action-token ids only; see _token_score)
+TOKEN_ACTION_TOP_LOGPROB, TOKEN_ACTION_ENTROPY = "token/action_top_logprob", "token/action_entropy"
 SAMPLES, ACTIONS = "samples/actions", "actions"
-BASELINE_EXTRAS = (TOKEN_LOGPROB, TOKEN_ENTROPY, TOKEN_MASK, SAMPLES, ACTIONS)
+BASELINE_EXTRAS = (TOKEN_LOGPROB, TOKEN_ENTROPY, TOKEN_MASK, TOKEN_ACTION_TOP_LOGPROB, TOKEN_ACTION_ENTROPY,
+                   SAMPLES, ACTIONS)
 
 KNN_KS = (1, 5, 10)
 PCA_DIMS = (32, 64, 128)
@@ -47,7 +57,10 @@ class BaselineOptions:
     seed: int = 0
     flavour: str = "paper"
     """'paper': the methods as the paper describes them; 'official': the authors' code's variants where
-    implemented (cumsum = running mean, STAC kernel exp(−d²)); docs/fidelity.md lists the rest"""
+    implemented (cumsum = running mean; STAC kernel exp(−d²); token uncertainty from a softmax over the
+    action-token ids with its max prob, at every decoded position; translation / rotation variance of
+    horizon step 0, gripper variance of the rest of the chunk; PCA-KMeans with every eval step projected
+    by the success PCA, their defect); docs/fidelity.md lists what is left"""
 
 
 Scored = list[tuple[dict, list[np.ndarray]]]  # [(config, [scores per eval split])]
@@ -140,12 +153,28 @@ def _per_step_eval(fn, key: str):
 
 
 def _token_score(stat: str):
+    """'paper': −log p of the sampled token and the entropy, over the full vocabulary. 'official': the
+    authors' code's statistics — a softmax over the FAST action-token ids only, and −log of its *largest*
+    probability (not the sampled token's) — at every decoded position, the text tokens included (the
+    positions ``token/mask`` marks: up to and including EOS)."""
+
     def score(train, evals, opts):
-        del train, opts
+        del train
+        official = opts.flavour == "official"
+        lp_key, ent_key = (TOKEN_ACTION_TOP_LOGPROB, TOKEN_ACTION_ENTROPY) if official else (TOKEN_LOGPROB,
+                                                                                            TOKEN_ENTROPY)
         res = []
         for e in evals:
+            # (the paper's arrays are checked by _needs_tokens; the mask says which positions were decoded)
+            missing = [k for k in (lp_key, ent_key, TOKEN_MASK) if official and k not in e.extras]
+            if missing:
+                raise BaselineInputError(
+                    f"--baselines-as official token uncertainty needs {', '.join(missing)} in the store; collect "
+                    "with a π0-FAST policy served by this version of openpi_hooks (it records them for "
+                    "return_features), or use --baselines-as paper"
+                )
             tm = e.extras.get(TOKEN_MASK)
-            res.append(tu.token_uncertainty_scores(e.extras[TOKEN_LOGPROB], e.extras[TOKEN_ENTROPY], tm, e.mask)[stat])
+            res.append(tu.token_uncertainty_scores(e.extras[lp_key], e.extras[ent_key], tm, e.mask)[stat])
         return [({}, res)]
 
     return score
@@ -186,7 +215,10 @@ def _pca_kmeans(tx, side, ex, opts):
     # a PCA dim above the feature dim is that dim, and more clusters than a side has steps is
     # that many: clip, then dedupe so each distinct config runs once
     grid = sorted({(min(dim, d), min(c, n_min)) for dim, c in itertools.product(PCA_DIMS, PCA_CLUSTERS)})
-    s = emb.pca_kmeans_scores(tx, side, ex, grid, seed=opts.seed, iters=opts.kmeans_iters, chunk=opts.chunk)
+    # 'official': the authors' code projects every eval step with the success PCA only (their defect)
+    project_with = "success" if opts.flavour == "official" else "own"
+    s = emb.pca_kmeans_scores(tx, side, ex, grid, seed=opts.seed, iters=opts.kmeans_iters, chunk=opts.chunk,
+                              project_with=project_with)
     return [({"dim": dim, "clusters": c}, s[i]) for i, (dim, c) in enumerate(grid)]
 
 
@@ -200,7 +232,13 @@ def _learned(method):
 
 
 def _total_var(group):
-    return _per_step_eval(lambda s: {(): sc.total_variation(s, group)}, SAMPLES)
+    paper = _per_step_eval(lambda s: {(): sc.total_variation(s, group)}, SAMPLES)
+    official = _per_step_eval(lambda s: {(): sc.official_total_variation(s, group)}, SAMPLES)
+
+    def score(train, evals, opts):
+        return (official if opts.flavour == "official" else paper)(train, evals, opts)
+
+    return score
 
 
 _cluster_entropy = _per_step_eval(

@@ -7,7 +7,8 @@ valid steps). Each step is scored by
   horizon step and action dimension of the across-sample variance (ddof=1, ``np.cov``'s
   convention). The translation / rotation / gripper variants restrict the action dimensions
   to one group (LIBERO's 7-D layout: xyz, axis-angle, gripper) but keep **all** H horizon
-  steps — not just the first one.
+  steps — not just the first one. :func:`official_total_variation` is the authors' code's
+  variant (``--baselines-as official``), which reads the groups off the flattened chunk.
 * **cluster entropy**: agglomerative clustering of the K flattened chunks with Ward linkage,
   cut at distance threshold δ, and the entropy (nats) of the resulting label histogram.
 
@@ -54,8 +55,37 @@ def total_variation(samples: StepSamples, group: str = "action") -> EvalScores:
     return np.asarray(_total_var(jnp.asarray(samples)))
 
 
+# The authors' code slices the covariance of the flattened chunk ``[H*a]`` (horizon-major) with the
+# per-step group bounds: xyz and rotation become horizon step 0's only, and "gripper" (``6:``) is step
+# 0's gripper plus every dimension of steps 1..H-1. Same bounds as ACTION_GROUPS, on the flat axis.
+OFFICIAL_FLAT_GROUPS = {
+    "action": None,
+    "trans": slice(0, 3),
+    "rot": slice(3, 6),
+    "gripper": slice(6, None),
+}
+
+
+def official_total_variation(samples: StepSamples, group: str = "action") -> EvalScores:
+    """The authors' code's ``trace(cov)`` of one group: :data:`OFFICIAL_FLAT_GROUPS` on the flattened
+    chunk, so translation / rotation use horizon step 0 only and "gripper" is the rest of the chunk
+    (the paper's variant, :func:`total_variation`, keeps every horizon step of each group)."""
+    samples = np.asarray(samples, np.float32)
+    if samples.ndim != 4:
+        raise ValueError(f"samples must be [M, K, H, a], got {samples.shape}")
+    if group not in OFFICIAL_FLAT_GROUPS:
+        raise ValueError(f"unknown action group {group!r}; expected one of {tuple(OFFICIAL_FLAT_GROUPS)}")
+    sl = OFFICIAL_FLAT_GROUPS[group]
+    flat = samples.reshape(*samples.shape[:2], -1)
+    if sl is not None:
+        if samples.shape[-1] != GROUPED_ACTION_DIM:
+            raise ValueError(f"the {group} group needs {GROUPED_ACTION_DIM}-D actions, got a={samples.shape[-1]}")
+        flat = flat[..., sl]
+    return np.asarray(_total_var(jnp.asarray(flat)))
+
+
 @jax.jit
-def _total_var(s):  # [M, K, H, g] -> [M]
+def _total_var(s):  # [M, K, H, g] or [M, K, F] -> [M]
     k = s.shape[1]
     flat = s.reshape(s.shape[0], k, -1)
     var = ((flat - flat.mean(1, keepdims=True)) ** 2).sum(1) / max(k - 1, 1)
