@@ -13,7 +13,12 @@ and the token's uncertainty.
   tokens — text tokens ("Action:", "|") would have no probability under the action-only distribution,
   so the log-prob is always the full-vocabulary one;
 - ``mask`` ``[B, n]``: True up to and including the element's first EOS, False after it and for steps
-  the loop never ran (those rows stay zero).
+  the loop never ran (those rows stay zero);
+- with ``action_vocab`` (the FAST action-token id range, :func:`action_vocab_of`), the statistics the
+  SAFE authors' code scores token uncertainty with (``--baselines-as official``), from the softmax
+  over those ids alone: ``action_top_logprob`` ``[B, n]``, the log of its largest probability (not
+  the sampled token's), and ``action_entropy`` ``[B, n]``, its entropy. They are kept for every
+  decoded position, text tokens included, as the authors do; the full logits ``[n, V]`` are not.
 
 The sampled tokens follow the same op sequence as openpi's loop, so they are identical for the same RNG.
 Feature axes: ``("token",)`` then width.
@@ -33,6 +38,7 @@ from openpi_hooks import guards
 
 SOURCES = {"encoded": "pi0fast/encoded", "pre_logits": "pi0fast/pre_logits"}
 AXES = ("token",)
+ACTION_STATS = ("action_top_logprob", "action_entropy")  # raw keys added when an action_vocab is given
 # Shapes (jaxtyping; b batch, k samples, n decoding steps, v vocabulary, w width, s KV-cache length). Named
 # here rather than inline: ruff reads a string inside an annotation as a forward reference (F722).
 Rng = Key[Array, ""]
@@ -80,6 +86,34 @@ def fast_action_vocab(
     return lo, hi
 
 
+def action_vocab_of(output_transform, paligemma_vocab_size: int) -> tuple[int, int] | None:
+    """The FAST action-token id range of a policy, read off the FAST tokenizer in its output transforms
+    (openpi's ``ExtractFASTActions.tokenizer``): its action vocabulary size and skip count. None when
+    the transforms hold no such tokenizer or its range does not fit in the vocabulary."""
+    stack = [output_transform]
+    while stack:
+        t = stack.pop()
+        tok = getattr(t, "tokenizer", None)
+        if tok is not None and hasattr(tok, "_fast_tokenizer") and hasattr(tok, "_fast_skip_tokens"):
+            fast = tok._fast_tokenizer
+            n = getattr(fast, "vocab_size", None) or getattr(fast, "n_bins", None)  # HF processor / tiny codec
+            if not isinstance(n, int):
+                return None
+            try:
+                return fast_action_vocab(paligemma_vocab_size, n, int(tok._fast_skip_tokens))
+            except ValueError:
+                return None
+        stack.extend(getattr(t, "transforms", ()))
+    return None
+
+
+def _action_stats(logits: jax.Array, action_vocab: tuple[int, int]):
+    """logits [B, V] f32 -> (log of the top probability [B], entropy [B]) of the softmax over the action ids."""
+    lo, hi = action_vocab
+    sub = jax.nn.log_softmax(logits[:, lo:hi], axis=-1)
+    return jnp.max(sub, axis=-1), -jnp.sum(jnp.exp(sub) * sub, axis=-1)
+
+
 def _token_stats(logits: jax.Array, token: jax.Array, entropy_vocab: tuple[int, int] | None):
     """logits [B, V] f32, token [B] -> (logprob [B], entropy [B])."""
     logp = jax.nn.log_softmax(logits, axis=-1)
@@ -105,16 +139,15 @@ class _Prefill(NamedTuple):
     prefix_start: Lengths
 
 
-def _check_args(model, max_decoding_steps, entropy_vocab=None) -> None:
+def _check_args(model, max_decoding_steps, entropy_vocab=None, action_vocab=None) -> None:
     if not isinstance(max_decoding_steps, int) or max_decoding_steps < 1:
         raise ValueError(f"max_decoding_steps must be a positive Python int (static), got {max_decoding_steps!r}")
     check_model(model)
-    if entropy_vocab is not None:
-        lo, hi = entropy_vocab
-        if not 0 <= lo < hi <= vocab_size(model):
-            raise ValueError(
-                f"entropy_vocab {entropy_vocab} is not a range inside the vocabulary [0, {vocab_size(model)})"
-            )
+    for name, vocab in (("entropy_vocab", entropy_vocab), ("action_vocab", action_vocab)):
+        if vocab is not None:
+            lo, hi = vocab
+            if not 0 <= lo < hi <= vocab_size(model):
+                raise ValueError(f"{name} {vocab} is not a range inside the vocabulary [0, {vocab_size(model)})")
 
 
 def _prefill(model: _pi0_fast.Pi0FAST, observation: _model.Observation, max_decoding_steps: int) -> _Prefill:
@@ -172,9 +205,10 @@ def sample_actions_with_features(
     max_decoding_steps: int = 256,
     temperature: float = 0.0,
     entropy_vocab: tuple[int, int] | None = None,
+    action_vocab: tuple[int, int] | None = None,
 ) -> tuple[Tokens, dict[str, Array]]:
     """Returns ``(tokens [B, max_decoding_steps] float, features)`` with features as in the module doc."""
-    _check_args(model, max_decoding_steps, entropy_vocab)
+    _check_args(model, max_decoding_steps, entropy_vocab, action_vocab)
     self = model
     eos = _pi0_fast.PALIGEMMA_EOS_TOKEN
     pre = _prefill(model, observation, max_decoding_steps)
@@ -190,6 +224,8 @@ def sample_actions_with_features(
         "entropy": jnp.zeros((batch, max_decoding_steps), jnp.float32),
         "mask": jnp.zeros((batch, max_decoding_steps), bool),
     }
+    if action_vocab is not None:
+        feats0.update({k: jnp.zeros((batch, max_decoding_steps), jnp.float32) for k in ACTION_STATS})
     # hidden states of the position whose logits produce the next token
     last_hidden = (pre.encoded, pre.pre_logits)
     seen_eos0 = jnp.zeros((batch,), bool)
@@ -210,15 +246,13 @@ def sample_actions_with_features(
         all_eos = jnp.all(has_eos)
 
         # --- features of token `step` (outside openpi's data flow: the tokens do not depend on them)
-        lp, ent = _token_stats(last_logit[:, 0].astype(jnp.float32), token[:, 0], entropy_vocab)
+        logits32 = last_logit[:, 0].astype(jnp.float32)
+        lp, ent = _token_stats(logits32, token[:, 0], entropy_vocab)
         valid = ~seen_eos
-        feats = {
-            "encoded": feats["encoded"].at[:, step].set(last_enc),
-            "pre_logits": feats["pre_logits"].at[:, step].set(last_pre),
-            "logprob": feats["logprob"].at[:, step].set(lp),
-            "entropy": feats["entropy"].at[:, step].set(ent),
-            "mask": feats["mask"].at[:, step].set(valid),
-        }
+        new = {"encoded": last_enc, "pre_logits": last_pre, "logprob": lp, "entropy": ent, "mask": valid}
+        if action_vocab is not None:
+            new.update(zip(ACTION_STATS, _action_stats(logits32, action_vocab), strict=True))
+        feats = {k: feats[k].at[:, step].set(v) for k, v in new.items()}
         seen_eos = seen_eos | has_eos
 
         token_embedding = self.PaliGemma.llm(token, embed_only=True)

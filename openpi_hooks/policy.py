@@ -147,6 +147,9 @@ class MonitoredPolicy(_policy.BasePolicy):
         self._fast_kwargs = {}
         if self.kind == "pi0_fast":
             self._fast_kwargs["entropy_vocab"] = _resolve_vocab(entropy_vocab, model)
+            # the action-id softmax statistics of --baselines-as official (None: no FAST tokenizer found)
+            self._fast_kwargs["action_vocab"] = pi0_fast_features.action_vocab_of(
+                policy._output_transform, pi0_fast_features.vocab_size(model))
         self.feature_set = hook_features.FeatureSet.create(self.kind, features, hook_features.feature_width(model))
         self.monitor = monitor
         self.monitor_error = ""  # a static reason the detector cannot run on this model ("" when it can)
@@ -231,7 +234,8 @@ class MonitoredPolicy(_policy.BasePolicy):
         feats = hook_features.aggregate(self.feature_set, raw)
         out = {"actions": actions, "features": {k: v[0] for k, v in feats.items()}}
         if self.kind == "pi0_fast":
-            out["token"] = {k: raw[k][0] for k in ("logprob", "entropy", "mask")}
+            out["token"] = {k: raw[k][0] for k in ("logprob", "entropy", "mask", *pi0_fast_features.ACTION_STATS)
+                            if k in raw}
         if self.num_samples:
             sample_rng = jax.random.fold_in(rng, 1)
             out["samples"] = hook_features.sample_k(
@@ -483,6 +487,10 @@ class MonitoredPolicy(_policy.BasePolicy):
                 keys[wire.TOKEN_LOGPROB] = np.asarray(out["token"]["logprob"], np.float32)
                 keys[wire.TOKEN_ENTROPY] = np.asarray(out["token"]["entropy"], np.float32)
                 keys[wire.TOKEN_MASK] = np.asarray(out["token"]["mask"], bool)
+                for k, key in zip(pi0_fast_features.ACTION_STATS, (wire.TOKEN_ACTION_TOP_LOGPROB,
+                                                                   wire.TOKEN_ACTION_ENTROPY), strict=True):
+                    if k in out["token"]:
+                        keys[key] = np.asarray(out["token"][k], np.float32)
             if "samples" in out:
                 state = np.asarray(inputs["state"][0])
                 samples = [self._policy._output_transform({"state": state, "actions": np.asarray(a)})["actions"]

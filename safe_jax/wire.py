@@ -92,6 +92,13 @@ TOKEN_ENTROPY = _declare("safe/token/entropy", "reply", "float32 [m]", "with ret
                          "each token's distribution", store="token/entropy")
 TOKEN_MASK = _declare("safe/token/mask", "reply", "bool [m]", "with return_features, π0-FAST: valid tokens "
                       "(False after EOS)", store="token/mask")
+TOKEN_ACTION_TOP_LOGPROB = _declare("safe/token/action_top_logprob", "reply", "float32 [m]", "with "
+                                    "return_features, π0-FAST: log of the top probability of the softmax over the "
+                                    "FAST action-token ids only (the SAFE authors' token statistic)",
+                                    store="token/action_top_logprob")
+TOKEN_ACTION_ENTROPY = _declare("safe/token/action_entropy", "reply", "float32 [m]", "with return_features, "
+                                "π0-FAST: entropy of the softmax over the FAST action-token ids only",
+                                store="token/action_entropy")
 SAMPLES_ACTIONS = _declare("safe/samples/actions", "reply", "float32 [K, H, a]", "with return_features and "
                            "--num-samples K: K extra sampled action chunks", store="samples/actions")
 
