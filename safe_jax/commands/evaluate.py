@@ -1,5 +1,7 @@
 """``safe-jax evaluate``: the paper's protocol (train per task split, mean ± std over splits) into
-metrics.json, table.md and plots; or, with ``--detector``, one checkpoint on a store."""
+metrics.json, table.md and plots; or, with ``--detector``, one checkpoint on a store. With
+``--shift-stores``, also the three evaluation axes (:mod:`safe_jax.axes`: unseen tasks, seen tasks
+under unseen perturbations, both) into axes.json, axes.md and axes.png."""
 
 from __future__ import annotations
 
@@ -32,31 +34,105 @@ class Evaluate:
     """with --methods all: 'official' runs the authors' code's variants where implemented (docs/fidelity.md)"""
     show_preset: bool = False
     """print --preset's search space (and, with --store, which of its features the store has) and exit"""
+    shift_stores: tuple[Path, ...] = ()
+    """rollout stores of perturbed variants of the base suite (same policy and feature; only read): also
+    evaluate on the three axes (unseen tasks / seen tasks shifted / unseen tasks shifted) into axes.*"""
+    control_hz: float = 20.0
+    """the environment's control rate (LIBERO: 20 Hz), for lead times in seconds on the axes"""
     protocol: Annotated[evaluate.ProtocolConfig, tyro.conf.OmitArgPrefixes] = dataclasses.field(
         default_factory=evaluate.ProtocolConfig)
 
 
 def run_evaluation(batch, out: Path, pcfg: evaluate.ProtocolConfig, *, baselines: bool, store_name: str,
-                   features: dict | None = None, baselines_as: str = "paper"):
+                   features: dict | None = None, baselines_as: str = "paper", shifted: dict | None = None,
+                   control_hz: float = 20.0):
     """SAFE under ``pcfg`` (and, with ``baselines``, every Table 1 baseline on the same splits) into ``out``.
-    ``features`` ({name: batch}, same episodes as ``batch``) are what a preset searches."""
+    ``features`` ({name: batch}, same episodes as ``batch``) are what a preset searches. ``shifted``
+    ({feature: axes.ShiftedRollouts}): also the three axes (axes.json / axes.md / axes.png)."""
     from safe_jax import report
 
     results = evaluate.run_protocol(features or batch, pcfg)
-    extra = _baseline_rows(batch, pcfg.seeds, pcfg.alpha, out, pcfg.split_rule, baselines_as) if baselines else None
+    extra, run_b = None, None
+    if baselines:
+        extra_evals = None if shifted is None else [{f: sh.batch for f, sh in shifted.items()
+                                                     if f == batch.feature_name}]
+        run_b = _baseline_run(batch, pcfg.seeds, pcfg.alpha, out, pcfg.split_rule, baselines_as, extra_evals)
+        extra = _report_rows(run_b, pcfg.alpha)
     payload = report.write_report(out, results, batch, alpha=pcfg.alpha, store=store_name, extra_rows=extra)
     print((out / "table.md").read_text())
     print(f"wrote {out}/metrics.json, table.md and {len(payload['plots'])} plots")
+    if shifted is not None:
+        payload = {**payload, "axes": write_axes(out, results, batch, shifted, pcfg, run_b, control_hz)}
     return payload
+
+
+def write_axes(out: Path, results, batch, shifted: dict, pcfg: evaluate.ProtocolConfig, baseline_run,
+               control_hz: float) -> dict:
+    """axes.json (NaN as null), axes.md and axes.png under ``out``; returns the JSON's dict."""
+    from safe_jax import atomic, axes
+
+    seconds = axes.seconds_per_call(batch, control_hz)
+    res = axes.evaluate_axes(results, batch, shifted, pcfg, baselines=baseline_run, seconds=seconds)
+    atomic.write_text(out / "axes.json", json.dumps(axes.to_jsonable(res), indent=1, allow_nan=False))
+    text = axes.to_markdown(res)
+    atomic.write_text(out / "axes.md", text)
+    plot_axes(res, out / "axes.png")
+    print(text)
+    print(f"wrote {out}/axes.json, axes.md and axes.png")
+    return res
+
+
+def plot_axes(res: dict, path: Path) -> Path:
+    """ROC-AUC vs fraction of T_task, one panel per axis, a line per method (mean ± std over splits);
+    SAFE and the best baseline in colour, the other baselines in gray."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from safe_jax import atomic, axes
+
+    x = np.asarray(res["fractions"]) * 100
+    fig, panels = plt.subplots(1, len(axes.AXES), figsize=(5 * len(axes.AXES), 4), sharey=True)
+    for ax, (axis, title) in zip(np.atleast_1d(panels), axes.AXES.items(), strict=True):
+        for name, m in res["methods"].items():
+            cells = m["summary"][axis]["auc_fraction"]
+            mean = np.asarray([c["mean"] if c["n"] else np.nan for c in cells], float)
+            std = np.asarray([c["std"] if c["n"] else np.nan for c in cells], float)
+            highlight = m["key"].startswith("safe_") or name == res.get("best_baseline")
+            kw = {"marker": "o", "label": name} if highlight else {"color": "0.75", "linewidth": 0.8}
+            ax.errorbar(x, mean, yerr=std if highlight else None, capsize=3, **kw)
+        ax.axhline(0.5, color="0.5", linestyle=":", linewidth=0.8)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("% of T_task")
+        ax.grid(alpha=0.3)
+    np.atleast_1d(panels)[0].set_ylabel("ROC-AUC")
+    np.atleast_1d(panels)[0].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    atomic.write_bytes(path, lambda f: fig.savefig(f, format="png", dpi=120))
+    plt.close(fig)
+    return path
 
 
 def _baseline_rows(batch, seeds, alpha: float, out: Path, split_rule: str = "paper", flavour: str = "paper"):
     """Every Table 1 baseline under the same splits; their own report goes to ``out/baselines``."""
+    return _report_rows(_baseline_run(batch, seeds, alpha, out, split_rule, flavour), alpha)
+
+
+def _baseline_run(batch, seeds, alpha: float, out: Path, split_rule: str = "paper", flavour: str = "paper",
+                  extra_evals=None):
+    """:func:`_baseline_rows`' run (``extra_evals``: also scored at each selected config, for the axes)."""
     from safe_jax.baselines import harness, registry
 
     results = harness.run_baselines(batch, seeds=tuple(seeds), methods="all", alpha=alpha, split_rule=split_rule,
-                                    options=registry.BaselineOptions(flavour=flavour))
+                                    options=registry.BaselineOptions(flavour=flavour), extra_evals=extra_evals)
     harness.save_report(results, out / "baselines")
+    return results
+
+
+def _report_rows(results, alpha: float):
+    from safe_jax.baselines import harness
+
     return harness.report_rows(results, alpha)
 
 
@@ -82,6 +158,8 @@ def run(a: Evaluate):
     if a.store is None:
         raise ConfigError("--store is required (the rollout store to evaluate)")
     if a.detector is not None:
+        if a.shift_stores:
+            raise ConfigError("--shift-stores evaluates the protocol's detectors; it does not apply with --detector")
         return _evaluate_checkpoint(a)
     extras = baseline_extras(a.store) if a.methods == "all" else ()
     features = None
@@ -92,8 +170,30 @@ def run(a: Evaluate):
             raise ConfigError(f"preset {a.protocol.preset}: the store has none of its features; it has {have}")
         features = {f: load_rollouts(a.store, f) for f in wanted}
     batch = load_rollouts(a.store, a.feature if features is None else next(iter(features)), extras=extras)
+    shifted = None
+    if a.shift_stores:  # checked and loaded before any training: a bad store costs seconds, not the run
+        shifted = load_shifted(a.store, a.shift_stores, features or {batch.feature_name: batch}, extras)
     return run_evaluation(batch, a.out, a.protocol, baselines=a.methods == "all", store_name=str(a.store),
-                          features=features, baselines_as=a.baselines_as)
+                          features=features, baselines_as=a.baselines_as, shifted=shifted, control_hz=a.control_hz)
+
+
+def load_shifted(base_store: Path, stores: Sequence[Path], base: dict, extras: Sequence[str]) -> dict:
+    """{feature: axes.ShiftedRollouts} of ``stores`` for every feature of ``base`` ({feature: base batch});
+    a store without the feature, without a base-task mapping, or the base store itself is one error line."""
+    from safe_jax import axes
+    from safe_jax.store import available_features, load_rollouts
+
+    for s in stores:
+        if Path(s).resolve() == Path(base_store).resolve():
+            raise axes.AxesError(f"shift store {s} is the base store: its rollouts are not shifted")
+        have = available_features(s)
+        for f in base:
+            if f not in have:
+                raise axes.AxesError(f"shift store {s} has no feature {f!r} (the base store's); it has {have}")
+    # the baselines' extras that every shift store has (a method needing another one is marked there)
+    common = [k for k in extras if all(k in baseline_extras(s) for s in stores)]
+    return {f: axes.shifted_rollouts(b, {str(s): load_rollouts(s, f, extras=common) for s in stores})
+            for f, b in base.items()}
 
 
 def _evaluate_checkpoint(a: Evaluate) -> dict:
