@@ -15,19 +15,21 @@ T_task, the task's shortest rollout. A monitor is worth most when it alarms *ear
 Pure jnp, static shapes (pad + mask): rollouts are rows of ``scores [n, t]`` with ``mask``; failure
 modes are integer ids ``[n]`` (``-1`` = no mode, e.g. unlabelled), ``num_modes`` static.
 
-Not yet in the evaluation tables (issue 15). How they join: per split and method, encode each
-rollout's ``failure_mode`` / ``failure_event_call`` meta with :func:`encode_modes` (the caller
-passes the mode list, so the core names no simulator); beside each seed's CP block add
-``auc_fraction_{seen,unseen}`` (:func:`auc_at_fractions` at :data:`FRACTIONS`, the headline's
-horizon), ``auc_call_*`` (:func:`auc_at_calls` at :data:`CALLS`) and, at the operating α's band
-row, :func:`early_cp_metrics`' per-mode flag rate and lead time (seconds per call = replan steps /
-20 Hz in LIBERO); summarise mean ± std over splits skipping NaN; table.md gets AUC columns at
-25/50/75/100 % of T_task and a methods × failure-mode table.
+How they join the evaluation (issue 15): :func:`measure` is the one place a detector's scores on
+one split part become an :class:`safe_jax.results.EarlyMetrics`, called by SAFE's
+``evaluate._finish_seed`` and the baselines' ``harness.evaluate_method`` alike. It reads each
+rollout's ``failure_mode`` / ``failure_event_call`` from ``batch.meta`` (the rollout store is the
+contract; the core names no simulator), with the mode list :func:`mode_names` derives from the
+whole store, so every seed of a method lists the same modes; it measures the AUCs at
+:data:`FRACTIONS` of the headline's T_task and at :data:`CALLS`, and, under the operating α's band
+with the CP columns' strict rule, the per-mode flag rate and lead time. A store without modes
+(schema v1, e.g. the embedded default) gets the AUCs and no per-mode block.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+import dataclasses
 import functools
 
 import jax
@@ -36,11 +38,21 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 import numpy as np
 
 from safe_jax import conformal, metrics
+from safe_jax.results import EarlyMetrics
+from safe_jax.store import RolloutBatch, StoreError
 
 FRACTIONS = (0.25, 0.5, 0.75, 1.0)
 """fractions of T_task the tables report"""
 CALLS = (1, 3, 5, 10)
 """fixed policy calls the tables report (docs/organism.md's v1 figures are at these)"""
+MODE_ORDER = ("success", "drop", "wrong_object", "knocked_over", "no_grasp", "timeout")
+"""the order tables list failure modes in: success first, then the LIBERO labeller's modes in its
+precedence order (``libero_runner.failure_modes.MODES``, repeated here because the core must not
+import the simulator side); any other name a store holds follows, sorted"""
+NO_MODE = ("unlabelled",)
+"""names that mean "no failure mode" (like a missing or null ``failure_mode``): id -1, in no mode's rate"""
+SECONDS_PER_CALL = 0.25
+"""LIBERO: one policy call per 5 replanned env steps at its 20 Hz control rate"""
 
 Scores = Float[ArrayLike, "n t"]
 Mask = Bool[ArrayLike, "n t"]
@@ -147,12 +159,64 @@ def early_cp_metrics(scores: Scores, mask: Mask, bands: Bands, event_call: PerRo
     return jax.vmap(one)(jnp.asarray(bands, jnp.float32))
 
 
+def _where(r: Mapping) -> str:
+    return f"episode {r.get('key', '?')}"
+
+
+def mode_names(records: Iterable[Mapping]) -> tuple[str, ...]:
+    """The failure modes present in episode metadata, in :data:`MODE_ORDER` (others appended, sorted);
+    () when no episode has one (a store from before failure modes were labelled)."""
+    present = set()
+    for r in records:
+        mode = r.get("failure_mode")
+        if mode is not None and not isinstance(mode, str):
+            raise StoreError(f"{_where(r)}: failure_mode must be a string or null, got {mode!r}")
+        if mode and mode not in NO_MODE:
+            present.add(mode)
+    return (*(m for m in MODE_ORDER if m in present), *sorted(present - set(MODE_ORDER)))
+
+
 def encode_modes(records: Iterable[Mapping], names: Sequence[str]) -> tuple[PerRolloutNp, PerRolloutNp]:
     """(mode id [n], event call [n]) from episode metadata (``failure_mode``, ``failure_event_call``):
     the id is the mode's index in ``names``, -1 for a mode not in it or none; the event is -1 where absent."""
     ids, events = [], []
     for r in records:
         mode, event = r.get("failure_mode"), r.get("failure_event_call")
+        if event is not None and (isinstance(event, bool) or not isinstance(event, int | np.integer) or event < 0):
+            raise StoreError(f"{_where(r)}: failure_event_call must be a policy-call index >= 0 or null, "
+                             f"got {event!r}")
         ids.append(names.index(mode) if mode in names else -1)
         events.append(-1 if event is None else int(event))
     return np.asarray(ids, np.int32), np.asarray(events, np.int32)
+
+
+def measure(scores: Scores, part: RolloutBatch, task_horizon: PerRollout, band: Band | None, *,
+            alpha: float | None,
+            modes: Sequence[str], seconds_per_call: float = SECONDS_PER_CALL,
+            fractions: Sequence[float] = FRACTIONS, calls: Sequence[int] = CALLS) -> EarlyMetrics:
+    """One detector's early-detection metrics on one split part (``part``'s rows of ``scores``).
+
+    ``task_horizon``: T_task of ``part``'s rollouts, the headline's (fraction 1 reproduces its AUC
+    exactly). ``band``: the CP band of ``alpha`` (the operating point), flagged with the CP columns'
+    strict s_t > δ_t; no band (too few successes to calibrate), no ``modes`` or no metadata: the AUCs only."""
+    s, mask, labels = jnp.asarray(scores, jnp.float32), jnp.asarray(part.mask), jnp.asarray(part.labels)
+    as_floats = (lambda x: tuple(float(v) for v in np.asarray(x, np.float64).reshape(-1)))
+    aucs = EarlyMetrics(
+        fractions=tuple(float(f) for f in fractions), calls=tuple(int(c) for c in calls),
+        auc_fraction=as_floats(auc_at_fractions(s, mask, labels, jnp.asarray(task_horizon),
+                                                jnp.asarray(fractions, jnp.float32))),
+        auc_call=as_floats(auc_at_calls(s, mask, labels, jnp.asarray(calls, jnp.int32))),
+    )
+    if band is None or alpha is None or not modes or len(part.meta) != part.num:
+        return aucs
+    ids, events = encode_modes(part.meta, modes)
+    out = early_cp_metrics(s, mask, jnp.asarray(band, jnp.float32)[None], events, ids, num_modes=len(modes),
+                           seconds_per_call=float(seconds_per_call), strict=True)
+    known = ids >= 0
+    count = (lambda keep: tuple(int(c) for c in np.bincount(ids[keep], minlength=len(modes))))
+    return dataclasses.replace(
+        aucs, alpha=float(alpha), seconds_per_call=float(seconds_per_call), modes=tuple(modes),
+        n_mode=count(known), n_event=count(known & (events >= 0)),
+        flag_rate=as_floats(out["flag_rate"][0]), lead_calls=as_floats(out["lead_calls_mean"][0]),
+        lead_s=as_floats(out["lead_s_mean"][0]), flagged_before_event=as_floats(out["flagged_before_event"][0]),
+    )

@@ -8,7 +8,9 @@ select one configuration (feature, lr, λ, init) by eval-seen ROC-AUC *averaged 
 as the authors do (``select="per_seed"``: the best per seed), never by eval-unseen; then, per seed,
 calibrate functional CP on eval-seen *successes* and report ROC-AUC on eval-seen and eval-unseen
 and TPR/TNR/bal-acc/T-det for every α, plus the empirical coverage (1 − FPR on successes) at the
-operating α under both CP quantile rules. Across seeds: mean ± std.
+operating α under both CP quantile rules, and the early-detection metrics (:func:`safe_jax.early.measure`:
+AUC at fractions of T_task and fixed calls; per failure mode, TPR and lead time at the operating α's
+band). Across seeds: mean ± std.
 
 ``run_protocol`` returns a :class:`ProtocolResult`: one :class:`safe_jax.results.MethodResult`
 per model (the same row type the baselines produce) plus each seed's arrays for the plots.
@@ -26,7 +28,7 @@ import jax.numpy as jnp
 from jaxtyping import Float, Int
 import numpy as np
 
-from safe_jax import checks, conformal, metrics, presets, splits, training
+from safe_jax import checks, conformal, early, metrics, presets, splits, training
 from safe_jax import detectors as det_lib
 from safe_jax.detectors import ModelKind
 from safe_jax.errors import SafeJaxError
@@ -86,9 +88,12 @@ class ProtocolConfig:
     """'stop': test only steps that ran; 'hold_last': the authors' 'by final end' rule"""
     preset: str | None = None
     """search a paper preset's space (features x lr x λ) instead of --lrs/--l2s on one feature"""
+    seconds_per_call: float = early.SECONDS_PER_CALL
+    """wall time of one policy call, for lead times in seconds: 0.25 s = LIBERO's 5 replanned env steps at 20 Hz"""
 
     def __post_init__(self):
         checks.protocol(self)  # its own fields; grid and train check themselves
+        checks.positive(self.seconds_per_call, name="--seconds-per-call")
         choices = {"split_rule": splits.SPLIT_RULES, "select": ("mean", "per_seed"),
                    "cp_quantile": conformal.QUANTILE_RULES, "t_det_norm": ("own", "longest"),
                    "after_end": ("stop", "hold_last")}
@@ -246,10 +251,16 @@ def _finish_seed(
            for rule, b in by_rule.items()}
     coverage = {rule: {part: 1.0 - c.rate("fpr", pcfg.alpha) for part, c in cp.items()} for rule, cp in cps.items()}
     cp = cps[pcfg.cp_quantile]
+    # early detection under the band the CP columns use (quantile rule, operating α, strict rule)
+    band, modes = by_rule[pcfg.cp_quantile].at(pcfg.alpha), early.mode_names(batch.meta)
+    early_by = {name: early.measure(scores[name], batch.subset(rows), horizon[rows], band, alpha=pcfg.alpha,
+                                    modes=modes, seconds_per_call=pcfg.seconds_per_call)
+                for name, rows in parts.items()}
     result = SeedResult(
         seed=seed, config=fit.chosen, auc_seen=auc["seen"], auc_unseen=auc["unseen"], grid_auc_seen=grid_aucs,
         cp_seen=cp["seen"], cp_unseen=cp["unseen"], auc_seen_full=auc_full["seen"],
         auc_unseen_full=auc_full["unseen"], split=split.to_json(), coverage=coverage,
+        early_seen=early_by["seen"], early_unseen=early_by["unseen"],
     )
     return result, SeedArtefacts(split=split, fit=fit, bands=by_rule[pcfg.cp_quantile], scores=scores)
 

@@ -1,5 +1,8 @@
-"""PNG plots people would rather look at than read: score curves against the CP band,
-ROC curves (seen / unseen), and the bal-acc vs T-det trade-off across α."""
+"""PNG plots people would rather look at than read: score curves against the CP band (also one
+episode per failure mode, with its event step), ROC curves (seen / unseen), early-detection AUC vs
+fraction of the task horizon, and the bal-acc vs T-det trade-off across α.
+
+A "flag" is s_t > δ_t everywhere here: the strict rule of the CP columns the plots sit beside."""
 
 from __future__ import annotations
 
@@ -44,7 +47,7 @@ def score_curves(
         L = int(lengths[i])
         c = "tab:red" if labels[i] == 1 else "tab:green"
         ax.plot(np.arange(L), scores[i, :L], color=c, lw=1, alpha=0.8)
-        hit = np.flatnonzero(scores[i, :L] >= band_full[:L])
+        hit = np.flatnonzero(scores[i, :L] > band_full[:L])
         if hit.size:
             ax.plot(hit[0], scores[i, hit[0]], "x", color="k", ms=6)
     ax.plot([], [], color="tab:red", label="failed rollout")
@@ -81,6 +84,50 @@ def balacc_vs_tdet(path, methods: dict, *, title="", note="") -> Path:
     ax.set_xlabel("T-det (relative first-flag time, failures; lower is earlier)")
     ax.set_ylabel("balanced accuracy")
     ax.set_title(title or "Accuracy vs. detection time across α (eval-unseen)")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.grid(alpha=0.3)
+    return _finish(fig, Path(path), note)
+
+
+def failure_mode_curves(path, episodes, band, *, alpha: float, seconds_per_call: float | None = None, title="",
+                        note="") -> Path:
+    """``episodes``: (label, scores [L], event call or None) each; their s_t against the CP band
+    δ_t, the event call as a dashed vertical line in the curve's colour and the first flag as an x."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    T = max((len(s) for _, s, _ in episodes), default=1)
+    band_full = np.asarray(band)[np.minimum(np.arange(T), len(band) - 1)]
+    ax.plot(np.arange(T), band_full, color="tab:blue", lw=1.8, label=f"CP band δ_t (α={alpha:g})")
+    colours = ("tab:red", "tab:orange", "tab:purple", "tab:brown")
+    fails = iter(colours)
+    for label, scores, event in episodes:
+        scores = np.asarray(scores, np.float64)
+        c = "tab:green" if label.startswith("success") else next(fails, "0.3")
+        ax.plot(np.arange(len(scores)), scores, color=c, lw=1.4, label=label)
+        hit = np.flatnonzero(scores > band_full[: len(scores)])
+        if hit.size:
+            ax.plot(hit[0], scores[hit[0]], "x", color=c, ms=9, mew=2)
+        if event is not None:
+            ax.axvline(int(event), color=c, ls="--", lw=1.2)
+    ax.plot([], [], "x", color="k", label="first flag ($s_t > δ_t$)")
+    ax.plot([], [], "--", color="k", lw=1.2, label="failure event (certain from here)")
+    xlabel = "policy call t" + (f" (1 call = {seconds_per_call:g} s)" if seconds_per_call else "")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("failure score $s_t$")
+    ax.set_title(title or "Failure scores by failure mode vs. the CP band")
+    ax.legend(fontsize=7, loc="upper left")
+    return _finish(fig, Path(path), note)
+
+
+def auc_vs_fraction(path, methods: dict, *, title="", note="") -> Path:
+    """``methods``: label -> (fractions [f], mean AUC [f], std [f]); one line per method."""
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    for label, (f, mean, std) in methods.items():
+        f, mean, std = (np.asarray(x, np.float64) for x in (f, mean, std))
+        ax.errorbar(100 * f, mean, yerr=std, marker="o", ms=3, lw=1.2, capsize=2, label=label)
+    ax.axhline(0.5, color="0.6", ls=":", lw=1)
+    ax.set_xlabel("% of the task horizon T_task read")
+    ax.set_ylabel("ROC-AUC of max $s_t$ so far")
+    ax.set_title(title or "ROC-AUC vs. fraction of T_task (eval-unseen)")
     ax.legend(fontsize=7, loc="lower right")
     ax.grid(alpha=0.3)
     return _finish(fig, Path(path), note)

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from safe_jax import atomic, metrics, plots
+from safe_jax import atomic, early, early_report, metrics, plots
 from safe_jax.results import MeanStd, MethodResult
 from safe_jax.store import RolloutBatch, json_default
 from safe_jax.synthetic import is_synthetic
@@ -35,24 +35,28 @@ def _at(row: MethodResult, alpha: float) -> MethodResult:
 
 def markdown_table(rows: Mapping[str, MethodResult], *, alpha: float, data_note: str) -> str:
     lines = [f"_{data_note}_", ""] if data_note else []
+    fractions = early.FRACTIONS  # the early-detection AUCs, appended after the paper's columns
     lines += [
         "| Method | ROC-AUC seen | ROC-AUC unseen | bal-acc unseen @α | T-det unseen @α "
-        "| TPR unseen @α | TNR unseen @α |",
-        "|---|---|---|---|---|---|---|",
+        "| TPR unseen @α | TNR unseen @α | " + " | ".join(early_report.fraction_header(fractions)) + " |",
+        "|---|---|---|---|---|---|---|" + "---|" * len(fractions),
     ]
     for name, row in rows.items():
         s = _at(row, alpha).summary
         cp = s.cp_unseen
         lines.append(
             f"| {name} | {_fmt(s.auc_seen)} | {_fmt(s.auc_unseen)} | {_fmt(cp and cp.bal_acc)} "
-            f"| {_fmt(cp and cp.t_det, 1.0)} | {_fmt(cp and cp.tpr)} | {_fmt(cp and cp.tnr)} |"
+            f"| {_fmt(cp and cp.t_det, 1.0)} | {_fmt(cp and cp.tpr)} | {_fmt(cp and cp.tnr)} | "
+            + " | ".join(early_report.fraction_cells(s.early_unseen, fractions)) + " |"
         )
     n_seeds = max((len(r.per_seed) for r in rows.values()), default=0)
     lines += [
         "",
         f"ROC-AUC of max_{{t<T_task}} s_t (T_task = the task's shortest rollout), ×100, mean ± std over "
         f"{n_seeds} task splits (30% of tasks unseen). CP columns at α = {alpha:g}: bal-acc, TPR, TNR ×100; "
-        "T-det = (first step with s_t > δ_t, +1) / the rollout's own length over failures (1 = never flagged).",
+        "T-det = (first step with s_t > δ_t, +1) / the rollout's own length over failures (1 = never flagged). "
+        "AUC unseen @f T_task: ROC-AUC ×100 of the max score over the first ceil(f·T_task) calls "
+        "(@100% = ROC-AUC unseen).",
     ]
     return "\n".join(lines) + "\n"
 
@@ -141,6 +145,7 @@ def write_report(
     note = SYNTHETIC_BANNER if synthetic else f"rollouts: {store} ({batch.num} episodes)"
     rows = {name: _at(row, alpha) for name, row in {**results.methods, **(extra_rows or {})}.items()}
     table = markdown_table(rows, alpha=alpha, data_note=note)
+    table += early_report.auc_table(rows) + early_report.mode_tables(rows, alpha=alpha)
     proto = results.protocol
     if proto:
         ep = proto["train"]["epochs"]
@@ -173,6 +178,12 @@ def write_report(
             curves[f"eval-{part}"] = (mx, sub.labels)
         pngs.append(plots.roc_curves(out / f"roc_{name}.png", curves, title=f"{name} ROC (split seed {split.seed})",
                                      note=banner))
+    if (modes_png := _failure_modes_plot(out, results, batch, alpha=alpha, note=banner)) is not None:
+        pngs.append(modes_png)
+    auc_f = {name: (e.fractions, [m.mean for m in e.auc_fraction], [m.std for m in e.auc_fraction])
+             for name, row in rows.items() if (e := row.summary.early_unseen) is not None}
+    if auc_f:
+        pngs.append(plots.auc_vs_fraction(out / "auc_vs_fraction.png", auc_f, note=banner))
     # every row's eval-unseen curve is its mean over seeds, so SAFE and the baselines compare alike
     curves_ba = {name: (c[0].t_det, c[0].bal_acc) for name, row in rows.items()
                  if (c := row.cp_unseen_curve()) is not None}
@@ -192,6 +203,53 @@ def write_report(
     }
     atomic.write_text(out / "metrics.json", json.dumps(payload, indent=1, default=_default))
     return payload
+
+
+MODE_PLOT_FAILURES = ("drop", "wrong_object")
+"""the failure modes failure_modes.png shows first (others, in early.MODE_ORDER, only if these are absent)"""
+
+
+def pick_mode_episodes(meta, keys, modes: tuple[str, ...]) -> dict[str, int]:
+    """{mode: row} of one episode per mode to plot: two failure modes (:data:`MODE_PLOT_FAILURES`
+    first) and success, each the first by key among the rows with that mode (deterministic)."""
+    fails = [m for m in (*MODE_PLOT_FAILURES, *modes) if m in modes and m != "success"]
+    wanted = [*dict.fromkeys(fails)][:2] + (["success"] if "success" in modes else [])
+    order = sorted(range(len(meta)), key=lambda i: (str(keys[i]) if keys else "", i))
+    picked = {}
+    for m in wanted:
+        row = next((i for i in order if meta[i].get("failure_mode") == m), None)
+        if row is not None:
+            picked[m] = row
+    return picked
+
+
+def _failure_modes_plot(out: Path, results: ProtocolResult, batch: RolloutBatch, *, alpha: float, note: str):
+    """failure_modes.png for the first seed of SAFE-MLP (else the first model): one episode per mode
+    (eval-unseen where that mode occurs, else eval-seen) against its CP band; None without modes."""
+    modes = early.mode_names(batch.meta)
+    if not modes or not results.artefacts:
+        return None
+    name = "SAFE-MLP" if "SAFE-MLP" in results.artefacts else next(iter(results.artefacts))
+    r0 = results.artefacts[name][0]
+    parts = {"unseen": r0.split.eval_unseen, "seen": r0.split.eval_seen}
+    episodes, found = [], set()
+    for part, rows in parts.items():
+        sub = batch.subset(rows)
+        for mode, i in pick_mode_episodes(sub.meta, sub.keys, modes).items():
+            if mode in found:
+                continue
+            found.add(mode)
+            m, L = sub.meta[i], int(sub.lengths[i])
+            where = f"{m.get('key', sub.keys[i] if sub.keys else i)}, eval-{part}"
+            episodes.append((mode, f"{mode} ({where})", r0.scores[part][i, :L], m.get("failure_event_call")))
+    if not episodes:
+        return None
+    rank = {m: k for k, m in enumerate((*MODE_PLOT_FAILURES, *early.MODE_ORDER))}
+    episodes.sort(key=lambda e: (e[0] == "success", rank.get(e[0], len(rank))))
+    spc = results.protocol.get("seconds_per_call") if results.protocol else None
+    return plots.failure_mode_curves(
+        out / "failure_modes.png", [e[1:] for e in episodes], r0.bands.at(alpha), alpha=alpha,
+        seconds_per_call=spc, title=f"{name}: one episode per failure mode (split seed {r0.split.seed})", note=note)
 
 
 def _default(o):

@@ -4,6 +4,8 @@ same row type, so the report reads fields (``row.summary.cp_unseen.tnr``), never
     CPMetrics      rates under the CP band, one value per calibrated α (one seed)
     SeedResult     one task split: chosen config, grid AUCs, ROC-AUC seen/unseen, CP seen/unseen
     CPAtAlpha      the CP rates at one α, mean ± std over seeds
+    EarlyMetrics   early detection on one split: AUC at fractions of T_task / fixed calls, per-mode rates at α
+    EarlySummary   the same, mean ± std over seeds
     MethodSummary  mean ± std of the headline numbers, and CP at the operating α
     MethodResult   one table row: a method's per-seed results and their summary
 
@@ -53,6 +55,11 @@ class MeanStd:
 
     def to_json(self) -> dict:
         return {"mean": self.mean, "std": self.std, "n": self.n}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> MeanStd:
+        mean, std = _floats((d["mean"], d["std"]))
+        return cls(mean=mean, std=std, n=int(d["n"]))
 
 
 EMPTY = MeanStd(mean=float("nan"), std=float("nan"), n=0)
@@ -108,6 +115,147 @@ class CPAtAlpha:
         return {"alpha": self.alpha, **{k: getattr(self, k).to_json() for k in CP_RATES}}
 
 
+# The per-mode figures of EarlyMetrics / EarlySummary, in the order they are written.
+MODE_RATES = ("flag_rate", "lead_calls", "lead_s", "flagged_before_event")
+
+
+def _floats(values) -> tuple[float, ...]:
+    """JSON's null (how NaN leaves the baselines' results.json) back to NaN."""
+    return tuple(float("nan") if v is None else float(v) for v in values)
+
+
+@dataclasses.dataclass(frozen=True)
+class EarlyMetrics:
+    """How early one detector alarms on one split (:mod:`safe_jax.early`).
+
+    ``auc_fraction[i]``: ROC-AUC of max_{t < ceil(fractions[i] · T_task)} s_t (fraction 1 = the headline);
+    ``auc_call[i]``: over the rollouts still running at ``calls[i]``. The per-mode block (empty when the
+    store has no failure modes, or there was no CP band) is measured under the band of ``alpha`` with the
+    CP columns' strict s_t > δ_t rule: ``flag_rate`` (TPR of a failure mode, FPR of ``success``), the mean
+    lead time ``event call − first flag`` over flagged rollouts with an event (> 0: before the event), in
+    calls and seconds, and ``flagged_before_event`` (fraction of the mode's rollouts with an event whose
+    first flag came at or before it). ``n_mode``: rollouts of each mode; ``n_event``: those with an event."""
+
+    fractions: tuple[float, ...]
+    auc_fraction: tuple[float, ...]
+    calls: tuple[int, ...]
+    auc_call: tuple[float, ...]
+    alpha: float | None = None
+    seconds_per_call: float | None = None
+    modes: tuple[str, ...] = ()
+    n_mode: tuple[int, ...] = ()
+    n_event: tuple[int, ...] = ()
+    flag_rate: tuple[float, ...] = ()
+    lead_calls: tuple[float, ...] = ()
+    lead_s: tuple[float, ...] = ()
+    flagged_before_event: tuple[float, ...] = ()
+
+    @property
+    def has_modes(self) -> bool:
+        return bool(self.modes) and self.alpha is not None
+
+    def mode(self, name: str, field: str) -> float:
+        """``field`` of mode ``name`` (NaN for a mode this split does not have)."""
+        return getattr(self, field)[self.modes.index(name)] if name in self.modes else float("nan")
+
+    def to_json(self) -> dict:
+        return {
+            "fractions": list(self.fractions), "auc_fraction": list(self.auc_fraction),
+            "calls": list(self.calls), "auc_call": list(self.auc_call),
+            "alpha": self.alpha, "seconds_per_call": self.seconds_per_call,
+            "modes": {m: {"n": self.n_mode[i], "n_event": self.n_event[i],
+                          **{k: getattr(self, k)[i] for k in MODE_RATES}} for i, m in enumerate(self.modes)},
+        }
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> EarlyMetrics:
+        modes = d.get("modes") or {}
+        return cls(
+            fractions=_floats(d["fractions"]), auc_fraction=_floats(d["auc_fraction"]),
+            calls=tuple(int(c) for c in d["calls"]), auc_call=_floats(d["auc_call"]),
+            alpha=None if d.get("alpha") is None else float(d["alpha"]),
+            seconds_per_call=None if d.get("seconds_per_call") is None else float(d["seconds_per_call"]),
+            modes=tuple(modes), n_mode=tuple(int(v["n"]) for v in modes.values()),
+            n_event=tuple(int(v["n_event"]) for v in modes.values()),
+            **{k: _floats(v[k] for v in modes.values()) for k in MODE_RATES},
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class EarlySummary:
+    """:class:`EarlyMetrics` mean ± std over seeds (NaN skipped; each MeanStd counts the seeds with a
+    value). The per-mode block comes from the seeds measured at ``alpha``; ``n_mode`` sums over them."""
+
+    fractions: tuple[float, ...]
+    auc_fraction: tuple[MeanStd, ...]
+    calls: tuple[int, ...]
+    auc_call: tuple[MeanStd, ...]
+    alpha: float | None = None
+    seconds_per_call: float | None = None
+    modes: tuple[str, ...] = ()
+    n_mode: tuple[int, ...] = ()
+    flag_rate: tuple[MeanStd, ...] = ()
+    lead_calls: tuple[MeanStd, ...] = ()
+    lead_s: tuple[MeanStd, ...] = ()
+    flagged_before_event: tuple[MeanStd, ...] = ()
+
+    @classmethod
+    def over_seeds(cls, per_seed: Sequence[EarlyMetrics], alpha: float) -> EarlySummary | None:
+        """None without any seed's early metrics; seeds whose band was another α give no per-mode block."""
+        if not per_seed:
+            return None
+        fractions, calls = per_seed[0].fractions, per_seed[0].calls
+        if any(e.fractions != fractions or e.calls != calls for e in per_seed):
+            raise ValueError("early metrics of different seeds were measured at different fractions / calls")
+        at = [e for e in per_seed if e.has_modes and _same_alpha(e.alpha, alpha)]
+        modes = tuple(dict.fromkeys(m for e in at for m in e.modes))  # first appearance, seeds in order
+        spc = {e.seconds_per_call for e in at}
+        return cls(
+            fractions=fractions, calls=calls,
+            auc_fraction=tuple(MeanStd.of(e.auc_fraction[i] for e in per_seed) for i in range(len(fractions))),
+            auc_call=tuple(MeanStd.of(e.auc_call[i] for e in per_seed) for i in range(len(calls))),
+            alpha=float(alpha) if at else None,
+            seconds_per_call=spc.pop() if len(spc) == 1 else None,
+            modes=modes,
+            n_mode=tuple(sum(e.n_mode[e.modes.index(m)] for e in at if m in e.modes) for m in modes),
+            **{k: tuple(MeanStd.of(e.mode(m, k) for e in at if m in e.modes) for m in modes) for k in MODE_RATES},
+        )
+
+    def mode(self, name: str, field: str) -> MeanStd:
+        return getattr(self, field)[self.modes.index(name)] if name in self.modes else EMPTY
+
+    def to_json(self) -> dict:
+        return {
+            "fractions": list(self.fractions), "auc_fraction": [m.to_json() for m in self.auc_fraction],
+            "calls": list(self.calls), "auc_call": [m.to_json() for m in self.auc_call],
+            "alpha": self.alpha, "seconds_per_call": self.seconds_per_call,
+            "modes": {m: {"n": self.n_mode[i], **{k: getattr(self, k)[i].to_json() for k in MODE_RATES}}
+                      for i, m in enumerate(self.modes)},
+        }
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> EarlySummary:
+        modes = d.get("modes") or {}
+        return cls(
+            fractions=_floats(d["fractions"]), auc_fraction=tuple(MeanStd.from_json(m) for m in d["auc_fraction"]),
+            calls=tuple(int(c) for c in d["calls"]), auc_call=tuple(MeanStd.from_json(m) for m in d["auc_call"]),
+            alpha=None if d.get("alpha") is None else float(d["alpha"]),
+            seconds_per_call=None if d.get("seconds_per_call") is None else float(d["seconds_per_call"]),
+            modes=tuple(modes), n_mode=tuple(int(v["n"]) for v in modes.values()),
+            **{k: tuple(MeanStd.from_json(v[k]) for v in modes.values()) for k in MODE_RATES},
+        )
+
+
+def _same_alpha(a: float | None, alpha: float) -> bool:
+    if a is None:
+        return False
+    try:
+        conformal.alpha_index((a,), alpha)
+        return True
+    except KeyError:
+        return False
+
+
 @dataclasses.dataclass(frozen=True)
 class GridPoint:
     """One searched config and its eval-seen ROC-AUC (the selection criterion)."""
@@ -135,6 +283,8 @@ class SeedResult:
     split: Mapping[str, Any] | None = None  # splits.Split.to_json()
     # empirical CP coverage (1 − FPR on successes) at the operating α: {quantile rule: {"seen"/"unseen": value}}
     coverage: Mapping[str, Mapping[str, float]] | None = None
+    early_seen: EarlyMetrics | None = None  # None: not measured (e.g. a row made elsewhere)
+    early_unseen: EarlyMetrics | None = None
 
     def to_json(self) -> dict:
         return {
@@ -150,6 +300,8 @@ class SeedResult:
             "grid_auc_seen": [g.to_json() for g in self.grid_auc_seen],
             "cp_seen": None if self.cp_seen is None else self.cp_seen.to_json(),
             "cp_unseen": None if self.cp_unseen is None else self.cp_unseen.to_json(),
+            "early_seen": None if self.early_seen is None else self.early_seen.to_json(),
+            "early_unseen": None if self.early_unseen is None else self.early_unseen.to_json(),
         }
 
 
@@ -166,6 +318,8 @@ class MethodSummary:
     cp_unseen: CPAtAlpha | None = None
     # {quantile rule: {"seen"/"unseen": MeanStd}} of SeedResult.coverage (SAFE only; at the α it was computed)
     coverage: Mapping[str, Mapping[str, MeanStd]] | None = None
+    early_seen: EarlySummary | None = None
+    early_unseen: EarlySummary | None = None
 
     @classmethod
     def of(cls, per_seed: Sequence[SeedResult], alpha: float) -> MethodSummary:
@@ -187,6 +341,9 @@ class MethodSummary:
             cp_seen=CPAtAlpha.over_seeds(cps("cp_seen"), alpha),
             cp_unseen=CPAtAlpha.over_seeds(cps("cp_unseen"), alpha),
             coverage=coverage,
+            early_seen=EarlySummary.over_seeds([s.early_seen for s in per_seed if s.early_seen is not None], alpha),
+            early_unseen=EarlySummary.over_seeds([s.early_unseen for s in per_seed if s.early_unseen is not None],
+                                                 alpha),
         )
 
     def to_json(self) -> dict:
@@ -197,6 +354,8 @@ class MethodSummary:
             "cp_unseen": None if self.cp_unseen is None else self.cp_unseen.to_json(),
             "coverage": None if self.coverage is None else
             {r: {p: m.to_json() for p, m in v.items()} for r, v in self.coverage.items()},
+            "early_seen": None if self.early_seen is None else self.early_seen.to_json(),
+            "early_unseen": None if self.early_unseen is None else self.early_unseen.to_json(),
         }
 
 

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from safe_jax import atomic, conformal, evaluate, metrics, splits
+from safe_jax import atomic, conformal, early, early_report, evaluate, metrics, splits
 from safe_jax.baselines import registry
 from safe_jax.baselines.common import cumsum_scores
 from safe_jax.results import CPMetrics, GridPoint, MeanStd, MethodResult, SeedResult
@@ -74,17 +74,18 @@ def _aucs(scores, mask, labels, horizon):
 
 
 def _cp(seen: RolloutBatch, s_seen: np.ndarray, unseen: RolloutBatch, s_unseen: np.ndarray, alphas,
-        seed: int) -> CPMetrics | None:
-    """Calibrate on eval-seen successes, evaluate on eval-unseen; None if too few successes."""
+        seed: int) -> tuple[CPMetrics | None, conformal.Bands | None]:
+    """Calibrate on eval-seen successes, evaluate on eval-unseen: (rates, bands); (None, None) if too
+    few successes."""
     ok = seen.labels == 0
     if ok.sum() < 4:
-        return None
+        return None, None
     bands = conformal.calibrate(s_seen[ok], seen.lengths[ok], alphas, seed=seed, length=s_seen.shape[1])
     m = metrics.cp_metrics(
         jnp.asarray(s_unseen), jnp.asarray(unseen.mask), jnp.asarray(unseen.lengths), jnp.asarray(unseen.labels),
         jnp.asarray(bands.upper),
     )
-    return CPMetrics.from_arrays(bands.alphas, m)
+    return CPMetrics.from_arrays(bands.alphas, m), bands
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,9 +108,15 @@ def evaluate_method(
     t_task: np.ndarray,
     alphas: Sequence[float],
     opts: registry.BaselineOptions,
+    *,
+    alpha: float | None = None,
+    seconds_per_call: float = early.SECONDS_PER_CALL,
 ) -> SeedResult:
-    """One method on one split: grid search on eval-seen, report eval-unseen + CP curves."""
-    return evaluate_selected(method, batches, split, t_task, alphas, opts)[0]
+    """One method on one split: grid search on eval-seen, report eval-unseen + CP curves, and the
+    early-detection metrics (:func:`safe_jax.early.measure`, as SAFE's rows; the per-mode block under
+    the band of the operating ``alpha``, none when ``alpha`` is None)."""
+    return evaluate_selected(method, batches, split, t_task, alphas, opts, alpha=alpha,
+                             seconds_per_call=seconds_per_call)[0]
 
 
 def evaluate_selected(
@@ -120,6 +127,9 @@ def evaluate_selected(
     alphas: Sequence[float],
     opts: registry.BaselineOptions,
     extra_evals: Sequence[Mapping[str, RolloutBatch]] = (),
+    *,
+    alpha: float | None = None,
+    seconds_per_call: float = early.SECONDS_PER_CALL,
 ) -> tuple[SeedResult, SelectedScores]:
     """:func:`evaluate_method`, and the selected config's scores. ``extra_evals`` (each {feature: batch},
     the same features as ``batches``) are scored in the same ``score_grid`` call as eval-seen/unseen
@@ -158,14 +168,22 @@ def evaluate_selected(
     unseen_auc = float(
         metrics.auc_at_task_horizon(jnp.asarray(unseen_scores[best]), unseen_ref.mask, unseen_ref.labels, h_unseen)
     )
+    cp_unseen, bands = _cp(seen_ref, seen_scores[best], unseen_ref, unseen_scores[best], alphas, split.seed)
+    band = None if bands is None or alpha is None else bands.at(alpha)
+    modes = early.mode_names(ref.meta)  # the whole store's, so every seed lists the same modes
+    early_seen, early_unseen = (
+        early.measure(s, part, h, band, alpha=alpha, modes=modes, seconds_per_call=seconds_per_call)
+        for s, part, h in ((seen_scores[best], seen_ref, h_seen), (unseen_scores[best], unseen_ref, h_unseen)))
     result = SeedResult(
         seed=split.seed,
         config=configs[best],
         auc_seen=float(seen_auc[best]),
         auc_unseen=unseen_auc,
         grid_auc_seen=tuple(GridPoint(c, float(v)) for c, v in zip(configs, seen_auc, strict=False)),
-        cp_unseen=_cp(seen_ref, seen_scores[best], unseen_ref, unseen_scores[best], alphas, split.seed),
+        cp_unseen=cp_unseen,
         split=split.to_json(),
+        early_seen=early_seen,
+        early_unseen=early_unseen,
     )
     return result, SelectedScores(split.seed, configs[best], seen_scores[best], unseen_scores[best], extra_scores[best])
 
@@ -205,6 +223,7 @@ def run_baselines(
     log: Callable[[str], None] | None = print,
     split_rule: splits.SplitRule = "paper",
     extra_evals: Sequence[RolloutBatch | Mapping[str, RolloutBatch]] | None = None,
+    seconds_per_call: float = early.SECONDS_PER_CALL,
 ) -> BaselineRun:
     """Every selected baseline over every seed's task split (``split_rule``: see :mod:`safe_jax.splits`);
     see the module docstring.
@@ -215,7 +234,9 @@ def run_baselines(
 
     ``alpha`` (default :data:`DEFAULT_ALPHA`) is the operating point of the rows' summaries; it
     is added to ``alphas`` if not already calibrated there. A method that does not apply to the
-    data (no token stats, samples or chunk overlap) gets a row with its ``reason``, shown as "–"."""
+    data (no token stats, samples or chunk overlap) gets a row with its ``reason``, shown as "–".
+    ``seconds_per_call`` converts the early-detection lead times to seconds (SAFE's
+    ``ProtocolConfig.seconds_per_call``; default LIBERO's 0.25 s)."""
     options = registry.BaselineOptions() if options is None else options
     alpha = DEFAULT_ALPHA if alpha is None else float(alpha)
     alphas = conformal.with_alpha(tuple(float(a) for a in alphas), alpha)
@@ -244,7 +265,8 @@ def run_baselines(
         for sp in split_list:
             sub_opts = dataclasses.replace(options, seed=options.seed + sp.seed)
             res, sel = evaluate_selected(m, batches, sp, t_task, alphas, sub_opts,
-                                         extras if why_extra is None else ())
+                                         extras if why_extra is None else (), alpha=alpha,
+                                         seconds_per_call=seconds_per_call)
             per_seed.append(res)
             kept.append(sel)
         if extra_evals is not None and why_extra is None:
@@ -284,7 +306,8 @@ def _pm(ms: MeanStd) -> str:
 
 def format_table(results: BaselineRun) -> str:
     """Markdown in the layout of Table 1: ROC-AUC × 100, mean ± std over seeds; the best mean
-    of each column in bold; inapplicable methods as "–" with the reason below the table."""
+    of each column in bold; inapplicable methods as "–" with the reason below the table. Then the
+    early-detection tables (:mod:`safe_jax.early_report`) of the applicable methods."""
     rows = list(results.methods.values())
 
     def cell(r: MethodResult, col: str) -> MeanStd:
@@ -320,7 +343,10 @@ def format_table(results: BaselineRun) -> str:
     lines.append("† needs K sampled action chunks per policy call.")
     if notes:
         lines += ["", "Not applicable to this data:", *notes]
-    return "\n".join(lines) + "\n"
+    # early detection after Table 1 (its layout unchanged): the same tables as SAFE's table.md
+    applicable = {r.name: r for r in rows if r.applies}
+    early_md = early_report.auc_table(applicable) + early_report.mode_tables(applicable, alpha=results.alpha)
+    return "\n".join(lines) + "\n" + early_md
 
 
 def plot_cp_curves(results: BaselineRun, path: str | Path, title: str = "eval-unseen, functional CP over α") -> Path:
