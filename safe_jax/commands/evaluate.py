@@ -56,7 +56,8 @@ def run_evaluation(batch, out: Path, pcfg: evaluate.ProtocolConfig, *, baselines
     if baselines:
         extra_evals = None if shifted is None else [{f: sh.batch for f, sh in shifted.items()
                                                      if f == batch.feature_name}]
-        run_b = _baseline_run(batch, pcfg.seeds, pcfg.alpha, out, pcfg.split_rule, baselines_as, extra_evals)
+        run_b = _baseline_run(batch, pcfg.seeds, pcfg.alpha, out, pcfg.split_rule, baselines_as, extra_evals,
+                              seconds_per_call=pcfg.seconds_per_call)
         extra = _report_rows(run_b, pcfg.alpha)
     payload = report.write_report(out, results, batch, alpha=pcfg.alpha, store=store_name, extra_rows=extra)
     print((out / "table.md").read_text())
@@ -120,12 +121,13 @@ def _baseline_rows(batch, seeds, alpha: float, out: Path, split_rule: str = "pap
 
 
 def _baseline_run(batch, seeds, alpha: float, out: Path, split_rule: str = "paper", flavour: str = "paper",
-                  extra_evals=None):
+                  extra_evals=None, seconds_per_call: float = evaluate.ProtocolConfig.seconds_per_call):
     """:func:`_baseline_rows`' run (``extra_evals``: also scored at each selected config, for the axes)."""
     from safe_jax.baselines import harness, registry
 
     results = harness.run_baselines(batch, seeds=tuple(seeds), methods="all", alpha=alpha, split_rule=split_rule,
-                                    options=registry.BaselineOptions(flavour=flavour), extra_evals=extra_evals)
+                                    options=registry.BaselineOptions(flavour=flavour), extra_evals=extra_evals,
+                                    seconds_per_call=seconds_per_call)
     harness.save_report(results, out / "baselines")
     return results
 
