@@ -194,3 +194,11 @@ def test_summary_skips_nan_and_counts_the_seeds_with_a_value():
     other = EarlySummary.over_seeds([em(0.6, 2.0)], 0.2)  # measured at another α: AUCs, no per-mode block
     assert other.modes == () and other.alpha is None and other.auc_fraction[1].mean == pytest.approx(0.9)
     assert MethodResult.of("x", "x", "g", (), 0.15).summary.early_unseen is None
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.25, float("nan")])
+def test_seconds_per_call_must_be_positive(bad):
+    from safe_jax.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--seconds-per-call must be a positive number"):
+        evaluate.ProtocolConfig(seconds_per_call=bad)
