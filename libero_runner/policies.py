@@ -60,6 +60,8 @@ class PolicySpec:
     """SAFE detector checkpoint to run online (its scores are recorded as monitor/*)"""
     num_samples: int = 0
     """extra action samples per call (recorded as samples/actions)"""
+    sample_temperature: float = 1.0
+    """π0-FAST decoding temperature of those samples (the SAFE authors sampled at 0.5)"""
     # Connecting: attempts x (open timeout + backoff) bounds the wait for an absent server.
     connect_attempts: int = 5
     connect_timeout_s: float = 10.0
@@ -128,6 +130,7 @@ def _in_process_policy(spec: PolicySpec, *, checkpoint: tuple[str, str] | None =
     else:
         which = serve.Checkpoint(config=checkpoint[0], dir=checkpoint[1])
     args = serve.Args(policy=which, features=spec.features, num_samples=spec.num_samples,
+                      sample_temperature=spec.sample_temperature,
                       detector=None if spec.detector is None else Path(spec.detector))
     return serve.create_policy(args)
 

@@ -115,3 +115,17 @@ def test_bad_arguments_name_the_problem(fast):
         hook_features.sample_k("pi0_fast", model, jax.random.key(0), obs, 2, {"num_steps": 4}, 1.0)
     with pytest.raises(ValueError, match="positive"):
         hook_features.sample_k("pi0_fast", model, jax.random.key(0), obs, 0, {}, 1.0)
+
+
+def test_collect_and_serve_thread_the_sample_temperature():
+    """The authors sampled π0-FAST at 0.5: a collection sets it with --policy.sample-temperature (in-process)
+    or the server's --sample-temperature; it reaches the sampler, and 1.0 stays the default."""
+    from libero_runner.policies import PolicySpec, make_policy
+    from openpi_hooks import serve
+    from safe_jax.errors import ConfigError
+
+    assert PolicySpec().sample_temperature == serve.Args().sample_temperature == 1.0
+    policy = make_policy(PolicySpec(url="tiny:pi0_fast", num_samples=2, sample_temperature=0.5))
+    assert policy._temperature == 0.5
+    with pytest.raises(ConfigError, match="sample-temperature"):
+        make_policy(PolicySpec(url="tiny:pi0_fast", num_samples=2, sample_temperature=-1.0))
