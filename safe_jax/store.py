@@ -14,6 +14,9 @@ An episode file holds per-policy-call arrays (leading axis ``T`` = number of pol
     token/logprob       [T, m]     float  optional: log p of each generated token
     token/entropy       [T, m]     float  optional: entropy of each token's distribution
     token/mask          [T, m]     bool   optional: valid tokens (False after EOS / padding)
+    token/action_top_logprob [T, m] float optional: log of the top probability of the softmax over the
+                                          FAST action-token ids only (the SAFE authors' token statistic)
+    token/action_entropy     [T, m] float optional: entropy of that action-id softmax
     samples/actions     [T, K, H, a]      optional: K sampled action chunks per call
     monitor/<name>      [T]        optional: online monitor outputs (score, threshold, flag)
 
