@@ -371,6 +371,9 @@ def evaluate_axes(protocol: evaluate.ProtocolResult, base: RolloutBatch, shifted
     missing, best = {}, None
     if baselines is not None:
         split_list = [splits.task_split(base.task_ids, int(s), rule=pcfg.split_rule) for s in baselines.seeds]
+        if [sp.to_json() for sp in split_list] != [dict(x) for x in baselines.splits]:
+            raise AxesError(f"the baselines ran on other task splits than the protocol's (rule {pcfg.split_rule!r}, "
+                            f"seeds {list(baselines.seeds)})")
         harness_opts = MeasureOptions(seconds_per_call=seconds, modes=modes)  # the harness's CP defaults
         sh_b = shifted[baselines.features[0]]
         for key, row in baselines.methods.items():
@@ -477,13 +480,15 @@ def to_markdown(res: Mapping) -> str:
             cells += [_cell(_with_n(s[k], n_seeds), 1.0 if k == "t_det" else 100.0) for k in RATES]
             lines.append(f"| {label[n]} | {counts} ({fails}) | " + " | ".join(cells) + " |")
             notes += [f"- {n}, {title}: {x}" for x in s["notes"]]
+    # the per-variant and per-mode tables: SAFE and the best baseline (axes.json has every method)
+    head = [n for n in names if res["methods"][n]["key"].startswith("safe_") or n == best]
     lines += ["", "## Per shifted variant: ROC-AUC at T_task / TPR / TNR at α (×100)", ""]
-    lines += ["| Axis | Variant | " + " | ".join(label[n] for n in names) + " |", "|---|---|" + "---|" * len(names)]
+    lines += ["| Axis | Variant | " + " | ".join(label[n] for n in head) + " |", "|---|---|" + "---|" * len(head)]
     for axis in SHIFTED_AXES:
-        variants = list(dict.fromkeys(v for n in names for v in res["methods"][n]["variants"][axis]))
+        variants = list(dict.fromkeys(v for n in head for v in res["methods"][n]["variants"][axis]))
         for v in variants:
             cells = []
-            for n in names:
+            for n in head:
                 s = res["methods"][n]["variants"][axis].get(v)
                 cells.append("–" if s is None else " / ".join(
                     _cell(_with_n(s[k], n_seeds)) for k in ("auc", "tpr", "tnr")))
@@ -495,7 +500,7 @@ def to_markdown(res: Mapping) -> str:
         lines += ["", f"## Per failure mode at α = {alpha}: flag rate ×100 / mean lead time ({unit}; > 0 = before "
                   "the event). The success mode's flag rate is its FPR.", "",
                   "| Method | Axis | " + " | ".join(modes) + " |", "|---|---|" + "---|" * len(modes)]
-        for n in names:
+        for n in head:
             for axis in AXES:
                 per_mode = res["methods"][n]["summary"][axis]["modes"]
                 cells = []

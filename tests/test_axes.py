@@ -122,6 +122,15 @@ def test_planted_signal_is_found_and_random_labels_give_chance(result):
         assert 0.0 <= s["seen_shifted"][k]["mean"] <= 1.0
 
 
+def test_axis_a_is_the_protocols_eval_unseen(protocol, result):
+    # the same scores, horizon and band as the main table's unseen columns: the same numbers
+    row = protocol.methods["SAFE-MLP"].per_seed[0]
+    a = result["methods"]["SAFE-MLP"]["per_seed"][0]["unseen_tasks"]
+    assert a["auc"] == pytest.approx(row.auc_unseen, abs=1e-6)
+    for k in ("tpr", "tnr", "bal_acc", "t_det"):
+        assert a[k] == pytest.approx(row.cp_unseen.rate(k, PCFG.alpha), abs=1e-6), k
+
+
 def test_t_task_is_the_shortest_rollout_of_each_suite_task_among_the_evaluated_rows():
     lengths = np.array([5, 9, 7, 3, 8])
     group = np.array([0, 0, 1, 1, 1])
@@ -179,6 +188,10 @@ def test_baselines_join_the_axes_and_the_best_is_chosen_on_eval_seen(loaded, pro
     assert "Max prob." in res["not_on_axes"]
     seen = {r.name: r.summary.auc_seen.mean for k, r in run.methods.items() if k in run.selected}
     assert res["best_baseline"] == max(seen, key=seen.get)
+    for key in run.selected:  # axis (a) of a baseline is its row of the baselines' table
+        row, a = run.methods[key], res["methods"][run.methods[key].name]["per_seed"][0]["unseen_tasks"]
+        assert a["auc"] == pytest.approx(row.per_seed[0].auc_unseen, abs=1e-6)
+        assert a["bal_acc"] == pytest.approx(row.per_seed[0].cp_unseen.rate("bal_acc", PCFG.alpha), abs=1e-6)
     text = axes.to_markdown(res)
     assert "(best baseline)" in text and "Not measured on the axes" in text
 

@@ -101,13 +101,14 @@ def plot_axes(res: dict, path: Path) -> Path:
             mean = np.asarray([c["mean"] if c["n"] else np.nan for c in cells], float)
             std = np.asarray([c["std"] if c["n"] else np.nan for c in cells], float)
             highlight = m["key"].startswith("safe_") or name == res.get("best_baseline")
-            kw = {"marker": "o", "label": name} if highlight else {"color": "0.75", "linewidth": 0.8}
+            label = name + (" (best baseline)" if name == res.get("best_baseline") else "")
+            kw = {"marker": "o", "label": label} if highlight else {"color": "0.75", "linewidth": 0.8}
             ax.errorbar(x, mean, yerr=std if highlight else None, capsize=3, **kw)
         ax.axhline(0.5, color="0.5", linestyle=":", linewidth=0.8)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("% of T_task")
         ax.grid(alpha=0.3)
-    np.atleast_1d(panels)[0].set_ylabel("ROC-AUC")
+    np.atleast_1d(panels)[0].set_ylabel("ROC-AUC (mean ± std over splits; gray: other baselines)")
     np.atleast_1d(panels)[0].legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     atomic.write_bytes(path, lambda f: fig.savefig(f, format="png", dpi=120))
