@@ -223,12 +223,31 @@ def _pca_kmeans(tx, side, ex, opts):
 
 
 def _learned(method):
-    def fn(tx, side, ex, opts):
+    """'paper': an MLP over the step's VLA feature. 'official': the authors' backbone, a 1-D U-Net over the
+    step's action chunk (``actions``) conditioned on the feature (see :mod:`safe_jax.baselines.learned_ood`)."""
+
+    def fn(tx, side, ex, opts, **chunks):
         cfg = dataclasses.replace(opts.ood, seed=opts.seed)
-        s = ood.learned_ood_scores(method, tx, side, ex, OOD_LRS, cfg, chunk=opts.chunk)
+        s = ood.learned_ood_scores(method, tx, side, ex, OOD_LRS, cfg, chunk=opts.chunk, **chunks)
         return [({"lr": lr}, s[i]) for i, lr in enumerate(OOD_LRS)]
 
-    return fn
+    paper = _feature_scorer(fn)
+
+    def score(train, evals, opts):
+        if opts.flavour != "official":
+            return paper(train, evals, opts)
+        if any(ACTIONS not in b.extras for b in (train, *evals)):
+            raise BaselineInputError(
+                f"--baselines-as official {method} needs the action chunks ({ACTIONS}) in the store; collect with "
+                "actions recorded, or use --baselines-as paper")
+        tx, side = _train_steps(train)
+        masks = [e.mask for e in evals]
+        ex, cuts = concat_evals([e.features for e in evals], masks)
+        chunks = {"train_actions": compact(train.extras[ACTIONS], train.mask),
+                  "eval_actions": concat_evals([e.extras[ACTIONS] for e in evals], masks)[0]}
+        return [(cfg, split_scatter(v, cuts, masks)) for cfg, v in fn(tx, side, ex, opts, **chunks)]
+
+    return score
 
 
 def _total_var(group):
@@ -279,9 +298,9 @@ BASELINES: tuple[Baseline, ...] = (
     Baseline("pca_kmeans", "PCA-KMeans", _EMB, {"dim": PCA_DIMS, "clusters": PCA_CLUSTERS}, True, True, False,
              _needs_features, _feature_scorer(_pca_kmeans)),
     Baseline("rnd", "RND", _EMB, {"lr": OOD_LRS}, False, True, False, _needs_features,
-             _feature_scorer(_learned("rnd"))),
+             _learned("rnd")),
     Baseline("logpzo", "LogpZO", _EMB, {"lr": OOD_LRS}, False, True, False, _needs_features,
-             _feature_scorer(_learned("logpzo"))),
+             _learned("logpzo")),
     Baseline("action_var", "Action total var.", _SAMPLE, {}, True, False, True, _needs_samples, _total_var("action")),
     Baseline("trans_var", "Trans. total var.", _SAMPLE, {}, True, False, True, _needs_grouped_samples,
              _total_var("trans")),
