@@ -233,3 +233,15 @@ def test_cli_shift_store_without_the_feature_is_one_line(stores, tmp_path, capsy
     assert rc == 1
     assert "has no feature" in _error_line(capsys)
     assert not out.exists()  # refused before any training or writing
+
+
+def test_a_shifted_store_of_failures_only_gives_nan_cells_with_the_reason(loaded, protocol):
+    base, sh = loaded
+    fails = sh.batch.subset(np.flatnonzero(sh.batch.labels == 1))
+    only = axes.shifted_rollouts(base, {"fails": fails})
+    res = axes.evaluate_axes(protocol, base, {FEATURE: only}, PCFG)
+    b = res["methods"]["SAFE-MLP"]["summary"]["seen_shifted"]
+    assert b["auc"]["n"] == 0 and b["tnr"]["n"] == 0 and b["tpr"]["n"] == 1
+    text = axes.to_markdown(res)
+    assert "Undefined cells:" in text and "only failures" in text
+    json.dumps(axes.to_jsonable(res), allow_nan=False)  # NaN leaves as null
