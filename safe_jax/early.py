@@ -17,7 +17,7 @@ modes are integer ids ``[n]`` (``-1`` = no mode, e.g. unlabelled), ``num_modes``
 
 How they join the evaluation (issue 15): :func:`measure` is the one place a detector's scores on
 one split part become an :class:`safe_jax.results.EarlyMetrics`, called by SAFE's
-``evaluate._finish_seed`` and the baselines' ``harness.evaluate_method`` alike. It reads each
+``evaluate._finish_seed`` and the baselines' ``harness.evaluate_selected`` alike. It reads each
 rollout's ``failure_mode`` / ``failure_event_call`` from ``batch.meta`` (the rollout store is the
 contract; the core names no simulator), with the mode list :func:`mode_names` derives from the
 whole store, so every seed of a method lists the same modes; it measures the AUCs at
