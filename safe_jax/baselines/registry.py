@@ -169,9 +169,9 @@ def _token_score(stat: str):
             missing = [k for k in (lp_key, ent_key, TOKEN_MASK) if official and k not in e.extras]
             if missing:
                 raise BaselineInputError(
-                    f"--baselines-as official token uncertainty needs {', '.join(missing)} in the store; collect "
-                    "with a π0-FAST policy served by this version of openpi_hooks (it records them for "
-                    "return_features), or use --baselines-as paper"
+                    f"--baselines-as official token uncertainty needs {', '.join(missing)} in the store; re-collect "
+                    "from a π0-FAST policy server of this safe-jax version (it records them with return_features), "
+                    "or use --baselines-as paper"
                 )
             tm = e.extras.get(TOKEN_MASK)
             res.append(tu.token_uncertainty_scores(e.extras[lp_key], e.extras[ent_key], tm, e.mask)[stat])
