@@ -39,9 +39,9 @@ import jax.numpy as jnp
 from jaxtyping import Bool, Float, Int
 import numpy as np
 
-from safe_jax import conformal, early, evaluate, metrics
+from safe_jax import early, evaluate, metrics, splits
 from safe_jax.errors import SafeJaxError
-from safe_jax.results import MeanStd
+from safe_jax.results import EarlyMetrics, EarlySummary, MeanStd
 from safe_jax.store import RolloutBatch
 
 Scores = Float[np.ndarray, "n t"]
@@ -146,18 +146,9 @@ def shifted_rollouts(base: RolloutBatch, shifted: Mapping[str, RolloutBatch]) ->
                            tuple(variant), tuple(sources))
 
 
-def seconds_per_call(batch: RolloutBatch, control_hz: float) -> float | None:
-    """Seconds between policy calls: the median env-step stride between calls / the control rate."""
-    if batch.env_steps is None:
-        return None
-    d = np.diff(batch.env_steps, axis=1)[batch.mask[:, 1:]]
-    return float(np.median(d)) / control_hz if d.size else None
-
-
-def failure_modes(*batches: RolloutBatch) -> tuple[str, ...]:
-    """The failure-mode names the rollouts' metadata use, ``success`` first."""
-    names = {m.get("failure_mode") for b in batches for m in b.meta} - {None}
-    return tuple(sorted(names, key=lambda n: (n != "success", str(n))))
+def failure_modes(base: RolloutBatch, shifted: ShiftedRollouts) -> tuple[str, ...]:
+    """The failure modes of the base and shifted rollouts' metadata, in :func:`safe_jax.early.mode_names`' order."""
+    return early.mode_names([*base.meta, *shifted.batch.meta])
 
 
 # ----------------------------------------------------------------------------- one measurement
@@ -169,85 +160,60 @@ class AxisMetrics:
 
     n: int
     n_fail: int
-    auc: float
-    auc_fraction: tuple[float, ...]  # at early.FRACTIONS of T_task
+    auc: float  # ROC-AUC at T_task
     tpr: float
     tnr: float
     bal_acc: float
     t_det: float
-    modes: tuple[str, ...] = ()
-    flag_rate: tuple[float, ...] = ()  # per mode (the success mode's is its FPR)
-    lead_calls: tuple[float, ...] = ()
-    lead_s: tuple[float, ...] = ()
+    early: EarlyMetrics | None = None  # early.measure: AUC at fractions of T_task / calls, per-mode rates
     note: str | None = None  # why some cells are NaN
 
     def to_json(self) -> dict:
-        return {"n": self.n, "n_fail": self.n_fail, "auc": self.auc, "auc_fraction": list(self.auc_fraction),
-                **{k: getattr(self, k) for k in RATES},
-                "modes": {m: {"flag_rate": self.flag_rate[i], "lead_calls": self.lead_calls[i],
-                              "lead_s": self.lead_s[i]} for i, m in enumerate(self.modes)},
-                "note": self.note}
+        return {"n": self.n, "n_fail": self.n_fail, "auc": self.auc, **{k: getattr(self, k) for k in RATES},
+                "early": None if self.early is None else self.early.to_json(), "note": self.note}
 
 
 @dataclasses.dataclass(frozen=True)
 class MeasureOptions:
-    """How the band is read: as the protocol's CP columns (evaluate.ProtocolConfig) or the harness's defaults."""
+    """How the band is read (the protocol's CP options for SAFE, the harness's defaults for a baseline)."""
 
+    alpha: float
     t_det_norm: metrics.TDetNorm = "own"
     after_end: metrics.AfterEnd = "stop"
-    seconds_per_call: float | None = None
+    seconds_per_call: float = early.SECONDS_PER_CALL
     modes: tuple[str, ...] = ()
-
-
-def task_horizons(lengths: PerRollout, group: PerRollout, valid: RowMask) -> PerRollout:
-    """T_task of every valid row: the shortest valid rollout of its group (1 for invalid rows, never read)."""
-    out = np.ones(lengths.shape, np.int32)
-    if valid.any():
-        out[valid] = metrics.task_min_lengths(lengths[valid], group[valid])
-    return out
 
 
 def measure(scores: Scores, batch: RolloutBatch, group: PerRollout, valid: RowMask, band: Band | None,
             opts: MeasureOptions) -> AxisMetrics:
-    """Every figure of one axis: ``scores`` [n, T] of ``batch``'s rows, measured on the ``valid`` rows."""
-    valid = np.asarray(valid, bool)
-    labels = np.asarray(batch.labels)
-    n, n_fail = int(valid.sum()), int(labels[valid].sum())
+    """Every figure of one axis: ``scores`` [n, T] of ``batch``'s rows, measured on the ``valid`` rows;
+    T_task per ``group`` among them. The early block is :func:`safe_jax.early.measure`, as in the main table."""
+    rows = np.flatnonzero(np.asarray(valid, bool))
     nan = float("nan")
-    fractions = tuple(nan for _ in early.FRACTIONS)
-    if n == 0:
-        return AxisMetrics(0, 0, nan, fractions, nan, nan, nan, nan, note="no rollouts")
-    if not np.isfinite(np.where(batch.mask, scores, 0.0)).all():
-        return AxisMetrics(n, n_fail, nan, fractions, nan, nan, nan, nan, note="non-finite scores")
-    horizon = task_horizons(np.asarray(batch.lengths), np.asarray(group), valid)
-    s, mask, v = jnp.asarray(scores, jnp.float32), jnp.asarray(batch.mask), jnp.asarray(valid)
-    auc = float(metrics.auc_at_task_horizon(s, mask, labels, horizon, v))
-    fractions = tuple(float(x) for x in early.auc_at_fractions(s, mask, labels, horizon, early.FRACTIONS, v))
+    if rows.size == 0:
+        return AxisMetrics(0, 0, nan, nan, nan, nan, nan, note="no rollouts")
+    part, s = batch.subset(rows), np.asarray(scores)[rows]
+    n, n_fail = part.num, int(part.labels.sum())
+    if not np.isfinite(np.where(part.mask, s, 0.0)).all():
+        return AxisMetrics(n, n_fail, nan, nan, nan, nan, nan, note="non-finite scores")
+    horizon = metrics.task_min_lengths(part.lengths, np.asarray(group)[rows])
+    auc = float(metrics.auc_at_task_horizon(jnp.asarray(s), part.mask, part.labels, horizon))
     rates = dict.fromkeys(RATES, nan)
-    mode_block: dict[str, Any] = {}
     if band is not None:
-        cp = metrics.cp_metrics(s, mask, batch.lengths, labels, jnp.asarray(band)[None], v,
+        cp = metrics.cp_metrics(jnp.asarray(s), part.mask, part.lengths, part.labels, jnp.asarray(band)[None],
                                 t_det_norm=opts.t_det_norm, after_end=opts.after_end)
         rates = {k: float(cp[k][0]) for k in RATES}
-        if opts.modes:
-            mode, event = early.encode_modes(batch.meta, list(opts.modes))
-            mode, event = np.where(valid, mode, -1), np.where(valid, event, -1)
-            e = early.early_cp_metrics(s, mask, jnp.asarray(band)[None], event, mode, num_modes=len(opts.modes),
-                                       seconds_per_call=nan if opts.seconds_per_call is None else opts.seconds_per_call)
-            mode_block = {"modes": opts.modes,
-                          "flag_rate": tuple(float(x) for x in e["flag_rate"][0]),
-                          "lead_calls": tuple(float(x) for x in e["lead_calls_mean"][0]),
-                          "lead_s": tuple(float(x) for x in e["lead_s_mean"][0])}
+    em = early.measure(s, part, horizon, band, alpha=opts.alpha, modes=opts.modes,
+                       seconds_per_call=opts.seconds_per_call)
     note = None
     if n_fail in (0, n):
         # one outcome only: ROC-AUC, bal-acc and the missing class's rates are undefined (cp_metrics
-        # would report 0 for them, a number nobody measured)
+        # would report 0 for them, a number nobody measured); the per-mode flag rates still hold
         missing = ("tnr",) if n_fail else ("tpr", "t_det")
-        auc, fractions = nan, tuple(nan for _ in fractions)
         rates.update(dict.fromkeys(("bal_acc", *missing), nan))
         note = (f"only {'failures' if n_fail else 'successes'} ({n} rollouts): ROC-AUC, bal-acc, "
                 f"{'/'.join(missing)} undefined")
-    return AxisMetrics(n, n_fail, auc, fractions, **rates, **mode_block, note=note)
+    return AxisMetrics(n, n_fail, auc, **rates, early=em, note=note)
 
 
 # ----------------------------------------------------------------------------- per method
@@ -298,38 +264,27 @@ def safe_seed_axes(protocol: evaluate.ProtocolResult, method: str, shifted: Mapp
     return out
 
 
-def baseline_seed_axes(selected, split_list, base: RolloutBatch, alphas: Sequence[float], alpha: float
-                       ) -> list[SeedAxes]:
-    """A baseline's selected scores (harness.SelectedScores per seed), its band calibrated as the harness's ``_cp``."""
-    out = []
-    for sel, sp in zip(selected, split_list, strict=True):
-        seen = base.subset(sp.eval_seen)
-        ok = seen.labels == 0
-        band = None
-        if ok.sum() >= 4:
-            bands = conformal.calibrate(sel.seen[ok], seen.lengths[ok], conformal.with_alpha(tuple(alphas), alpha),
-                                        seed=sp.seed, length=sel.seen.shape[1])
-            band = bands.at(alpha)
-        out.append(SeedAxes(sp.seed, sp.seen_tasks, sp.unseen_tasks, sel.unseen, sp.eval_unseen, sel.extra[0], band))
-    return out
+def baseline_seed_axes(selected, split_list) -> list[SeedAxes]:
+    """A baseline's selected scores and band (harness.SelectedScores per seed) as :class:`SeedAxes`."""
+    return [SeedAxes(sp.seed, sp.seen_tasks, sp.unseen_tasks, sel.unseen, sp.eval_unseen, sel.extra[0], sel.band)
+            for sel, sp in zip(selected, split_list, strict=True)]
 
 
 # ----------------------------------------------------------------------------- over seeds
 
 
-def summarise(per_seed: Sequence[AxisMetrics]) -> dict:
-    """Mean ± std (finite values only, with n) of every figure over the seeds."""
+def summarise(per_seed: Sequence[AxisMetrics], alpha: float) -> dict:
+    """Mean ± std (finite values only, with n) of every figure over the seeds; the early block as
+    :class:`safe_jax.results.EarlySummary` (the main table's)."""
     def ms(values) -> dict:
         return MeanStd.of(values).to_json()
 
-    modes = per_seed[0].modes if per_seed else ()
+    summary = EarlySummary.over_seeds([m.early for m in per_seed if m.early is not None], alpha)
     return {
         "n_rollouts": [m.n for m in per_seed], "n_fail": [m.n_fail for m in per_seed],
         "auc": ms(m.auc for m in per_seed),
-        "auc_fraction": [ms(m.auc_fraction[i] for m in per_seed) for i in range(len(early.FRACTIONS))],
         **{k: ms(getattr(m, k) for m in per_seed) for k in RATES},
-        "modes": {name: {f: ms(getattr(m, f)[i] for m in per_seed if m.modes)
-                         for f in ("flag_rate", "lead_calls", "lead_s")} for i, name in enumerate(modes)},
+        "early": None if summary is None else summary.to_json(),
         "notes": sorted({f"seed {i}: {m.note}" for i, m in enumerate(per_seed) if m.note}),
     }
 
@@ -338,11 +293,12 @@ def method_axes(name: str, key: str, group: str, seeds: Sequence[SeedAxes], base
                 sh: ShiftedRollouts, opts: MeasureOptions) -> dict:
     """One method's JSON block: per seed and axis, and their summary (per axis, per variant)."""
     per_seed = [axes_of_seed(sa, base, sh, opts) for sa in seeds]
-    summary = {axis: summarise([p[0][axis] for p in per_seed]) for axis in AXES}
+    summary = {axis: summarise([p[0][axis] for p in per_seed], opts.alpha) for axis in AXES}
     variants = {}
     for axis in SHIFTED_AXES:
         names = list(dict.fromkeys(v for p in per_seed for v in p[1][axis]))
-        variants[axis] = {v: summarise([p[1][axis][v] for p in per_seed if v in p[1][axis]]) for v in names}
+        variants[axis] = {v: summarise([p[1][axis][v] for p in per_seed if v in p[1][axis]], opts.alpha)
+                          for v in names}
     return {
         "name": name, "key": key, "group": group,
         "summary": summary, "variants": variants,
@@ -353,15 +309,14 @@ def method_axes(name: str, key: str, group: str, seeds: Sequence[SeedAxes], base
 
 
 def evaluate_axes(protocol: evaluate.ProtocolResult, base: RolloutBatch, shifted: Mapping[str, ShiftedRollouts],
-                  pcfg: evaluate.ProtocolConfig, *, baselines=None, seconds: float | None = None) -> dict:
+                  pcfg: evaluate.ProtocolConfig, *, baselines=None) -> dict:
     """SAFE's models (and, given the harness's ``BaselineRun`` of ``run_baselines(extra_evals=[shifted])``,
     every baseline that ran on the shifted rollouts) on the three axes: a JSON-able dict (NaN kept; see
-    :func:`to_jsonable`). ``shifted`` is {feature: ShiftedRollouts} of the same stores."""
-    from safe_jax import splits
-
+    :func:`to_jsonable`). ``shifted`` is {feature: ShiftedRollouts} of the same stores. Lead times in
+    seconds use ``pcfg.seconds_per_call``."""
     sh0 = next(iter(shifted.values()))
-    modes = failure_modes(base, sh0.batch)
-    safe_opts = MeasureOptions(pcfg.t_det_norm, pcfg.after_end, seconds, modes)
+    modes, seconds = failure_modes(base, sh0), pcfg.seconds_per_call
+    safe_opts = MeasureOptions(pcfg.alpha, pcfg.t_det_norm, pcfg.after_end, seconds, modes)
     methods = {}
     for name in protocol.methods:
         row = protocol.methods[name]
@@ -374,13 +329,13 @@ def evaluate_axes(protocol: evaluate.ProtocolResult, base: RolloutBatch, shifted
         if [sp.to_json() for sp in split_list] != [dict(x) for x in baselines.splits]:
             raise AxesError(f"the baselines ran on other task splits than the protocol's (rule {pcfg.split_rule!r}, "
                             f"seeds {list(baselines.seeds)})")
-        harness_opts = MeasureOptions(seconds_per_call=seconds, modes=modes)  # the harness's CP defaults
+        harness_opts = MeasureOptions(pcfg.alpha, seconds_per_call=seconds, modes=modes)  # the harness's CP defaults
         sh_b = shifted[baselines.features[0]]
         for key, row in baselines.methods.items():
             if key not in baselines.selected:
                 missing[row.name] = row.reason if not row.applies else baselines.extra_missing.get(key, "not run")
                 continue
-            seeds = baseline_seed_axes(baselines.selected[key], split_list, base, baselines.alphas, pcfg.alpha)
+            seeds = baseline_seed_axes(baselines.selected[key], split_list)
             methods[row.name] = method_axes(row.name, key, row.group, seeds, base, sh_b, harness_opts)
         # "the best baseline" is chosen on eval-seen, as every config is: never on the axes themselves
         seen_auc = {n: baselines.methods[m["key"]].summary.auc_seen.mean for n, m in methods.items()
@@ -433,6 +388,11 @@ def _with_n(ms: Mapping, n_seeds: int) -> Mapping:
     return {**ms, "n_of": ms.get("n", 0) not in (0, n_seeds)}
 
 
+def auc_fraction_cells(summary: Mapping, k: int) -> list[Mapping]:
+    """An axis summary's AUC-at-fraction cells (empty cells where it had no rollouts)."""
+    return (summary.get("early") or {}).get("auc_fraction") or [MeanStd.of(()).to_json()] * k
+
+
 def _ordered(res: Mapping) -> list[str]:
     """SAFE first, then the best baseline, then the other baselines."""
     names = list(res["methods"])
@@ -476,7 +436,7 @@ def to_markdown(res: Mapping) -> str:
             s = res["methods"][n]["summary"][axis]
             counts = "/".join(str(x) for x in sorted(set(s["n_rollouts"])))
             fails = "/".join(str(x) for x in sorted(set(s["n_fail"])))
-            cells = [_cell(_with_n(x, n_seeds)) for x in s["auc_fraction"]]
+            cells = [_cell(_with_n(x, n_seeds)) for x in auc_fraction_cells(s, len(pcts))]
             cells += [_cell(_with_n(s[k], n_seeds), 1.0 if k == "t_det" else 100.0) for k in RATES]
             lines.append(f"| {label[n]} | {counts} ({fails}) | " + " | ".join(cells) + " |")
             notes += [f"- {n}, {title}: {x}" for x in s["notes"]]
@@ -502,7 +462,7 @@ def to_markdown(res: Mapping) -> str:
                   "| Method | Axis | " + " | ".join(modes) + " |", "|---|---|" + "---|" * len(modes)]
         for n in head:
             for axis in AXES:
-                per_mode = res["methods"][n]["summary"][axis]["modes"]
+                per_mode = (res["methods"][n]["summary"][axis]["early"] or {}).get("modes", {})
                 cells = []
                 for m in modes:
                     pm = per_mode.get(m)

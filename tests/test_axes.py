@@ -86,7 +86,7 @@ def protocol(loaded):
 @pytest.fixture(scope="module")
 def result(loaded, protocol):
     base, sh = loaded
-    return axes.evaluate_axes(protocol, base, {FEATURE: sh}, PCFG, seconds=0.25)
+    return axes.evaluate_axes(protocol, base, {FEATURE: sh}, PCFG)
 
 
 def test_shifted_rows_land_on_the_axis_of_their_base_task(loaded, result):
@@ -115,11 +115,19 @@ def test_planted_signal_is_found_and_random_labels_give_chance(result):
     # AUC ≈ 1, but less so across them.)
     assert abs(v["swap"]["auc"]["mean"] - 0.5) < 0.2
     assert v["lan"]["auc"]["mean"] > v["swap"]["auc"]["mean"] + 0.15
-    fr = [c["mean"] for c in s["seen_shifted"]["auc_fraction"]]
+    fr = [c["mean"] for c in s["seen_shifted"]["early"]["auc_fraction"]]
     assert fr[-1] == pytest.approx(s["seen_shifted"]["auc"]["mean"])  # 100 % of T_task is the headline
     assert fr[0] < fr[-1]  # the drift starts after an onset: a quarter of T_task sees less of it
     for k in ("tpr", "tnr"):
         assert 0.0 <= s["seen_shifted"][k]["mean"] <= 1.0
+    modes = s["seen_shifted"]["early"]["modes"]
+    # the success mode's flag rate is the FPR under the same band and rule as the TNR column; every
+    # failure here is a timeout, so its flag rate is the TPR; the event is the last call: alarms lead it
+    assert modes["success"]["flag_rate"]["mean"] == pytest.approx(1 - s["seen_shifted"]["tnr"]["mean"], abs=1e-6)
+    assert modes["timeout"]["flag_rate"]["mean"] == pytest.approx(s["seen_shifted"]["tpr"]["mean"], abs=1e-6)
+    assert modes["timeout"]["lead_calls"]["mean"] > 0
+    assert modes["timeout"]["lead_s"]["mean"] == pytest.approx(PCFG.seconds_per_call * modes["timeout"]["lead_calls"]
+                                                               ["mean"], rel=1e-5)
 
 
 def test_axis_a_is_the_protocols_eval_unseen(protocol, result):
@@ -131,11 +139,22 @@ def test_axis_a_is_the_protocols_eval_unseen(protocol, result):
         assert a[k] == pytest.approx(row.cp_unseen.rate(k, PCFG.alpha), abs=1e-6), k
 
 
-def test_t_task_is_the_shortest_rollout_of_each_suite_task_among_the_evaluated_rows():
-    lengths = np.array([5, 9, 7, 3, 8])
-    group = np.array([0, 0, 1, 1, 1])
-    valid = np.array([True, True, True, False, True])
-    assert axes.task_horizons(lengths, group, valid).tolist() == [5, 5, 7, 1, 7]
+def test_t_task_is_the_shortest_rollout_of_its_task_among_the_evaluated_rows(loaded):
+    base, _ = loaded
+    # one (suite, task): a failure whose score jumps at call 5, two successes; a 3-call rollout of the
+    # same task is not evaluated. T_task over the evaluated rows is 8 (the failure's jump is read);
+    # over every row it would be 3 and the success with the score-1 start would rank first.
+    part = base.subset(np.arange(4))
+    lengths = np.array([8, 8, 3, 8], np.int32)
+    T = part.mask.shape[1]
+    part = dataclasses.replace(part, lengths=lengths, mask=np.arange(T)[None] < lengths[:, None],
+                               labels=np.array([1, 0, 0, 0], np.int32))
+    scores = np.zeros((4, T), np.float32)
+    scores[0, 5:8] = 10.0
+    scores[1, 0] = 1.0
+    valid = np.array([True, True, False, True])
+    m = axes.measure(scores, part, np.zeros(4, np.int32), valid, None, axes.MeasureOptions(alpha=0.15))
+    assert m.n == 3 and m.auc == 1.0 and m.early.auc_fraction[-1] == 1.0
 
 
 def test_an_axis_with_one_outcome_is_nan_with_its_reason(loaded):
@@ -144,11 +163,13 @@ def test_an_axis_with_one_outcome_is_nan_with_its_reason(loaded):
     sub = base.subset(fails)
     scores = np.random.default_rng(0).normal(size=sub.mask.shape).astype(np.float32)
     band = np.zeros(sub.mask.shape[1], np.float32)
-    m = axes.measure(scores, sub, sub.task_ids, np.ones(sub.num, bool), band, axes.MeasureOptions())
-    assert np.isnan(m.auc) and np.isnan(m.tnr) and np.isnan(m.bal_acc) and all(np.isnan(m.auc_fraction))
+    opts = axes.MeasureOptions(alpha=0.15, modes=("success", "timeout"))
+    m = axes.measure(scores, sub, sub.task_ids, np.ones(sub.num, bool), band, opts)
+    assert np.isnan(m.auc) and np.isnan(m.tnr) and np.isnan(m.bal_acc) and all(np.isnan(m.early.auc_fraction))
+    assert m.early.mode("timeout", "flag_rate") == 1.0  # a failure mode's flag rate is still defined
     assert m.tpr == 1.0  # every failure's scores cross a band at 0 somewhere (scores ~ N(0, 1))
     assert "only failures" in m.note
-    empty = axes.measure(scores, sub, sub.task_ids, np.zeros(sub.num, bool), band, axes.MeasureOptions())
+    empty = axes.measure(scores, sub, sub.task_ids, np.zeros(sub.num, bool), band, opts)
     assert empty.n == 0 and empty.note == "no rollouts"
 
 

@@ -99,6 +99,7 @@ class SelectedScores:
     seen: np.ndarray
     unseen: np.ndarray
     extra: tuple[np.ndarray, ...]
+    band: np.ndarray | None = None  # the operating α's band its CP columns use (None: too few successes)
 
 
 def evaluate_method(
@@ -185,7 +186,8 @@ def evaluate_selected(
         early_seen=early_seen,
         early_unseen=early_unseen,
     )
-    return result, SelectedScores(split.seed, configs[best], seen_scores[best], unseen_scores[best], extra_scores[best])
+    return result, SelectedScores(split.seed, configs[best], seen_scores[best], unseen_scores[best], extra_scores[best],
+                                  band)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -37,15 +37,12 @@ class Evaluate:
     shift_stores: tuple[Path, ...] = ()
     """rollout stores of perturbed variants of the base suite (same policy and feature; only read): also
     evaluate on the three axes (unseen tasks / seen tasks shifted / unseen tasks shifted) into axes.*"""
-    control_hz: float = 20.0
-    """the environment's control rate (LIBERO: 20 Hz), for lead times in seconds on the axes"""
     protocol: Annotated[evaluate.ProtocolConfig, tyro.conf.OmitArgPrefixes] = dataclasses.field(
         default_factory=evaluate.ProtocolConfig)
 
 
 def run_evaluation(batch, out: Path, pcfg: evaluate.ProtocolConfig, *, baselines: bool, store_name: str,
-                   features: dict | None = None, baselines_as: str = "paper", shifted: dict | None = None,
-                   control_hz: float = 20.0):
+                   features: dict | None = None, baselines_as: str = "paper", shifted: dict | None = None):
     """SAFE under ``pcfg`` (and, with ``baselines``, every Table 1 baseline on the same splits) into ``out``.
     ``features`` ({name: batch}, same episodes as ``batch``) are what a preset searches. ``shifted``
     ({feature: axes.ShiftedRollouts}): also the three axes (axes.json / axes.md / axes.png)."""
@@ -63,17 +60,15 @@ def run_evaluation(batch, out: Path, pcfg: evaluate.ProtocolConfig, *, baselines
     print((out / "table.md").read_text())
     print(f"wrote {out}/metrics.json, table.md and {len(payload['plots'])} plots")
     if shifted is not None:
-        payload = {**payload, "axes": write_axes(out, results, batch, shifted, pcfg, run_b, control_hz)}
+        payload = {**payload, "axes": write_axes(out, results, batch, shifted, pcfg, run_b)}
     return payload
 
 
-def write_axes(out: Path, results, batch, shifted: dict, pcfg: evaluate.ProtocolConfig, baseline_run,
-               control_hz: float) -> dict:
+def write_axes(out: Path, results, batch, shifted: dict, pcfg: evaluate.ProtocolConfig, baseline_run) -> dict:
     """axes.json (NaN as null), axes.md and axes.png under ``out``; returns the JSON's dict."""
     from safe_jax import atomic, axes
 
-    seconds = axes.seconds_per_call(batch, control_hz)
-    res = axes.evaluate_axes(results, batch, shifted, pcfg, baselines=baseline_run, seconds=seconds)
+    res = axes.evaluate_axes(results, batch, shifted, pcfg, baselines=baseline_run)
     atomic.write_text(out / "axes.json", json.dumps(axes.to_jsonable(res), indent=1, allow_nan=False))
     text = axes.to_markdown(res)
     atomic.write_text(out / "axes.md", text)
@@ -97,7 +92,7 @@ def plot_axes(res: dict, path: Path) -> Path:
     fig, panels = plt.subplots(1, len(axes.AXES), figsize=(5 * len(axes.AXES), 4), sharey=True)
     for ax, (axis, title) in zip(np.atleast_1d(panels), axes.AXES.items(), strict=True):
         for name, m in res["methods"].items():
-            cells = m["summary"][axis]["auc_fraction"]
+            cells = axes.auc_fraction_cells(m["summary"][axis], len(x))
             mean = np.asarray([c["mean"] if c["n"] else np.nan for c in cells], float)
             std = np.asarray([c["std"] if c["n"] else np.nan for c in cells], float)
             highlight = m["key"].startswith("safe_") or name == res.get("best_baseline")
@@ -177,7 +172,7 @@ def run(a: Evaluate):
     if a.shift_stores:  # checked and loaded before any training: a bad store costs seconds, not the run
         shifted = load_shifted(a.store, a.shift_stores, features or {batch.feature_name: batch}, extras)
     return run_evaluation(batch, a.out, a.protocol, baselines=a.methods == "all", store_name=str(a.store),
-                          features=features, baselines_as=a.baselines_as, shifted=shifted, control_hz=a.control_hz)
+                          features=features, baselines_as=a.baselines_as, shifted=shifted)
 
 
 def load_shifted(base_store: Path, stores: Sequence[Path], base: dict, extras: Sequence[str]) -> dict:
