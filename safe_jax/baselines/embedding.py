@@ -187,8 +187,8 @@ def pca_kmeans_scores(
     is compared with the failure side's centres too, although those live in the failure PCA's
     coordinates. The two bases differ in mean, subspace and the sign of each axis, so the failure
     distance is not a distance to the failure clusters. It is here only so their table can be
-    reproduced; the signs follow scikit-learn's PCA (≥ 1.5: each component's largest-magnitude
-    loading positive), which the authors' numbers depend on."""
+    reproduced; the signs follow scikit-learn's PCA (each component's largest-magnitude loading
+    positive; the tests check it against scikit-learn 1.9), which the authors' numbers depend on."""
     if project_with not in ("own", "success"):
         raise ValueError(f"project_with must be 'own' or 'success', got {project_with!r}")
     _check_sides(train_side)
