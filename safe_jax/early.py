@@ -47,8 +47,8 @@ CALLS = (1, 3, 5, 10)
 """fixed policy calls the tables report (docs/organism.md's v1 figures are at these)"""
 MODE_ORDER = ("success", "drop", "wrong_object", "knocked_over", "no_grasp", "timeout")
 """the order tables list failure modes in: success first, then the LIBERO labeller's modes in its
-precedence order (``libero_runner.failure_modes.MODES``, repeated here because the core must not
-import the simulator side); any other name a store holds follows, sorted"""
+precedence order (the collector's label list, repeated here because the core must not import the
+simulator side); any other name a store holds follows, sorted"""
 NO_MODE = ("unlabelled",)
 """names that mean "no failure mode" (like a missing or null ``failure_mode``): id -1, in no mode's rate"""
 SECONDS_PER_CALL = 0.25
