@@ -4,6 +4,7 @@ feature (``--baselines-as official``)."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from flax import nnx
@@ -12,8 +13,11 @@ import numpy as np
 import pytest
 
 from safe_jax.baselines import learned_ood as ood
+from safe_jax.baselines import registry
+from safe_jax.baselines.common import BaselineInputError
 from safe_jax.baselines.unet1d import ConditionalUNet1D
 from safe_jax.metrics import roc_auc
+from safe_jax.store import RolloutBatch
 
 REFERENCE = Path(__file__).parent / "data" / "learned_ood_paper_reference.npz"
 # the settings the reference was captured with (small, so the check runs in seconds)
@@ -49,8 +53,8 @@ def test_unet_shapes_and_conditioning():
     """Chunk-shaped output for even and odd horizons (the down/up path crops, never pads); the FiLM
     conditioning reaches the output, and each row depends on its own conditioning vector only."""
     rng = np.random.default_rng(0)
-    for horizon, channels in ((7, (8, 16)), (5, (4, 8, 16))):  # odd lengths at every level
-        net = ConditionalUNet1D(3, 6, 2, channels=channels, kernel=3, cond_width=8, rngs=nnx.Rngs(0))
+    for horizon, channels, blocks in ((7, (8, 16), 2), (5, (4, 8, 16), 1)):  # odd lengths at every level
+        net = ConditionalUNet1D(3, 6, 2, channels=channels, kernel=3, cond_width=8, blocks=blocks, rngs=nnx.Rngs(0))
         x = jax.numpy.asarray(rng.normal(size=(4, horizon, 3)), np.float32)
         c = rng.normal(size=(4, 6)).astype(np.float32)
         y = np.asarray(net(x, c))
@@ -126,3 +130,63 @@ def test_official_logpzo_sees_a_chunk_of_the_wrong_feature():
     s, labels = _scores("logpzo", "mismatched")
     aucs = _rollout_aucs(s, labels)
     assert max(aucs) > 0.9, aucs
+
+
+# ----------------------------------------------------------------------------- through the registry
+
+REG_OPTS = {"ood": ood.OODConfig(**PLANT_CFG)}  # the planted tests' settings and shapes: their compiled training
+
+
+def _planted_batch(seed: int, *, pad_with: float = 0.0) -> RolloutBatch:
+    """:func:`planted_chunks` (jagged failures) as a padded store batch: every rollout gets 2 padded
+    steps holding ``pad_with`` in its features and chunks."""
+    feats, chunks, labels = planted_chunks(32, seed, "jagged")
+    n = labels.size
+
+    def padded(x):
+        x = x.reshape((n, T) + x.shape[1:])
+        return np.concatenate([x, np.full((n, 2) + x.shape[2:], pad_with, np.float32)], 1)
+
+    mask = np.arange(T + 2)[None] < T
+    return RolloutBatch(features=padded(feats), mask=np.repeat(mask, n, 0), lengths=np.full(n, T, np.int32),
+                        labels=labels, task_ids=np.zeros(n, np.int32), feature_name="planted/feature",
+                        extras={"actions": padded(chunks)})
+
+
+def test_official_through_the_registry_uses_chunks_and_ignores_padding():
+    """``flavour="official"`` routes RND to the U-Net (the planted jagged failures separate, as
+    they do not for the paper's MLP on the label-free features); 1e6 in the padded steps of
+    features *and* chunks changes no valid-step score, and padded steps score 0."""
+    m = registry.BY_KEY["rnd"]
+    official = registry.BaselineOptions(flavour="official", **REG_OPTS)
+    train, ev = _planted_batch(0), _planted_batch(1)
+    clean = m.score_grid(train, [ev], official)
+    noisy = m.score_grid(_planted_batch(0, pad_with=1e6), [_planted_batch(1, pad_with=1e6)], official)
+    paper = m.score_grid(train, [ev], registry.BaselineOptions(**REG_OPTS))
+    assert [c for c, _ in clean] == [c for c, _ in paper] == [{"lr": lr} for lr in registry.OOD_LRS]
+    for (_, s1), (_, s2), (_, sp) in zip(clean, noisy, paper, strict=True):
+        np.testing.assert_allclose(s1[0][ev.mask], s2[0][ev.mask], rtol=1e-5, atol=1e-5)
+        assert np.isfinite(s2[0]).all() and (s1[0][~ev.mask] == 0).all()
+        def auc(scores):  # of the rollouts' max over valid steps
+            return roc_auc(np.where(ev.mask, scores, -np.inf).max(1), ev.labels)
+
+        assert auc(s1[0]) > 0.9 and auc(sp[0]) < 0.8, (auc(s1[0]), auc(sp[0]))
+
+
+@pytest.mark.parametrize("method", ["rnd", "logpzo"])
+def test_official_without_action_chunks_is_one_clear_error(method):
+    train, ev = _planted_batch(0), _planted_batch(1)
+    no_chunks = dataclasses.replace(train, extras={})
+    with pytest.raises(BaselineInputError, match=r"official .* needs the action chunks \(actions\)"):
+        registry.BY_KEY[method].score_grid(no_chunks, [ev], registry.BaselineOptions(flavour="official", **REG_OPTS))
+
+
+def test_mismatched_chunk_arrays_are_one_clear_error():
+    tx, ta, ty = planted_chunks(4, 0, "jagged")
+    side = np.repeat(ty, T)
+    with pytest.raises(BaselineInputError, match="one chunk per feature row"):
+        ood.learned_ood_scores("rnd", tx, side, tx, train_actions=ta[:-1], eval_actions=ta)
+    with pytest.raises(BaselineInputError, match="differ in"):
+        ood.learned_ood_scores("rnd", tx, side, tx, train_actions=ta, eval_actions=ta[:, :-1])
+    with pytest.raises(BaselineInputError, match="both the train and the eval"):
+        ood.learned_ood_scores("rnd", tx, side, tx, train_actions=ta)

@@ -64,6 +64,7 @@ class OODConfig:
     unet_channels: tuple[int, ...] = (16, 32)  # U-Net backbone: width per level (one ×2 downsampling)
     unet_kernel: int = 5
     unet_cond_width: int = 32  # the VLA feature (+ flow time) is projected to this width first
+    unet_blocks: int = 2  # residual blocks per level
 
 
 class MLP(nnx.Module):
@@ -129,7 +130,7 @@ def _unet_nets(method: str, d: int, a: int, cfg: OODConfig):
         raise ValueError(f"unknown learned OOD method {method!r}; expected one of {METHODS}")
     cond = d + (N_TIME_FEATURES if method == "logpzo" else 0)
     return lambda key: ConditionalUNet1D(a, cond, a, channels=cfg.unet_channels, kernel=cfg.unet_kernel,
-                                         cond_width=cfg.unet_cond_width, rngs=nnx.Rngs(key))
+                                         cond_width=cfg.unet_cond_width, blocks=cfg.unet_blocks, rngs=nnx.Rngs(key))
 
 
 def _unet_ood_score(method, graphdef, params, target, e, a):

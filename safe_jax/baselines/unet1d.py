@@ -7,9 +7,11 @@ from the architecture's description, sized for CPU (a few 10 k parameters at the
 
 Layout, for ``channels = (c0, c1, …)``::
 
-    chunk [B, H, a] ─ level 0: 2 res blocks (c0) ─┬─ down (stride-2 conv) ─ level 1 … ─ last level (no down)
+    chunk [B, H, a] ─ level 0: n res blocks (c0) ─┬─ down (stride-2 conv) ─ level 1 … ─ last level (no down)
                                                  skip                                   │
-    out [B, H, d_out] ─ 1×1 conv ─ 2 res blocks (c0) ─ concat ── up (×2 repeat + conv) ─┘
+    out [B, H, d_out] ─ 1×1 conv ─ n res blocks (c0) ─ concat ── up (×2 repeat + conv) ─┘
+
+(``n = blocks`` per level, 2 by default as in the usual design; 1 halves the compiled program.)
 
 An odd length is handled without padding: the stride-2 conv rounds up and the upsampled signal
 is cropped to its skip's length, so any horizon ≥ 1 works with one compiled shape per horizon.
@@ -88,16 +90,18 @@ class ConditionalUNet1D(nnx.Module):
         channels: Sequence[int] = (16, 32),
         kernel: int = 5,
         cond_width: int = 32,
+        blocks: int = 2,
         rngs: nnx.Rngs,
     ):
-        if not channels:
-            raise ValueError("ConditionalUNet1D needs at least one level (channels is empty)")
+        if not channels or blocks < 1:
+            raise ValueError(f"ConditionalUNet1D needs at least one level and one block per level, got "
+                             f"channels={tuple(channels)}, blocks={blocks}")
         self.cond_proj = nnx.Linear(cond_dim, cond_width, rngs=rngs)
         self.down_blocks, self.downsamples = [], []
         c_prev = action_dim
         for i, c in enumerate(channels):
-            self.down_blocks.append([FiLMResBlock(c_prev, c, cond_width, kernel, rngs=rngs),
-                                     FiLMResBlock(c, c, cond_width, kernel, rngs=rngs)])
+            self.down_blocks.append([FiLMResBlock(c_prev if j == 0 else c, c, cond_width, kernel, rngs=rngs)
+                                     for j in range(blocks)])
             if i < len(channels) - 1:
                 self.downsamples.append(nnx.Conv(c, c, kernel_size=(3,), strides=(2,), padding=((1, 1),),
                                                  rngs=rngs))
@@ -105,8 +109,8 @@ class ConditionalUNet1D(nnx.Module):
         self.upsamples, self.up_blocks = [], []
         for c_skip in reversed(channels[:-1]):  # from the second-deepest level back to the top
             self.upsamples.append(Upsample(c_prev, rngs=rngs))
-            self.up_blocks.append([FiLMResBlock(c_prev + c_skip, c_skip, cond_width, kernel, rngs=rngs),
-                                   FiLMResBlock(c_skip, c_skip, cond_width, kernel, rngs=rngs)])
+            self.up_blocks.append([FiLMResBlock(c_prev + c_skip if j == 0 else c_skip, c_skip, cond_width, kernel,
+                                                rngs=rngs) for j in range(blocks)])
             c_prev = c_skip
         self.head = nnx.Conv(c_prev, out_dim, kernel_size=(1,), rngs=rngs)
 
@@ -114,15 +118,17 @@ class ConditionalUNet1D(nnx.Module):
         c = jax.nn.mish(self.cond_proj(cond))
         skips = []
         h = x
-        for i, (b1, b2) in enumerate(self.down_blocks):
-            h = b2(b1(h, c), c)
+        for i, level in enumerate(self.down_blocks):
+            for block in level:
+                h = block(h, c)
             if i < len(self.downsamples):
                 skips.append(h)
                 h = self.downsamples[i](h)
-        for up, (b1, b2) in zip(self.upsamples, self.up_blocks, strict=True):
+        for up, level in zip(self.upsamples, self.up_blocks, strict=True):
             s = skips.pop()
             h = jnp.concatenate([up(h, s.shape[1]), s], axis=-1)
-            h = b2(b1(h, c), c)
+            for block in level:
+                h = block(h, c)
         return self.head(h)
 
 
