@@ -61,7 +61,7 @@ class OODConfig:
     steps: int = 1000
     batch_size: int = 256
     seed: int = 0
-    unet_channels: tuple[int, ...] = (16, 32)  # U-Net backbone: width per level (one ×2 downsampling)
+    unet_channels: tuple[int, ...] = (16, 32)  # U-Net backbone: width per level (×2 downsampling between levels)
     unet_kernel: int = 5
     unet_cond_width: int = 32  # the VLA feature (+ flow time) is projected to this width first
     unet_blocks: int = 2  # residual blocks per level
