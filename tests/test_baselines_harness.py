@@ -230,3 +230,13 @@ def test_an_operating_alpha_outside_the_grid_is_calibrated_and_reported(batch):
     # an α that was never calibrated is refused, not silently replaced by its nearest neighbour
     with pytest.raises(KeyError, match="not calibrated"):
         harness.report_rows(res, alpha=0.135)
+
+
+def test_an_official_variant_the_store_cannot_feed_is_a_dash_and_the_rest_still_run(batch):
+    """The planted store has the paper's token stats but not the action-id ones the authors' variant
+    needs: under --baselines-as official that row says why, and the other methods still run."""
+    opts = dataclasses.replace(FAST, flavour="official")
+    res = harness.run_baselines(batch, seeds=(0,), methods="max_prob,mahalanobis", options=opts, log=None)
+    assert not res.methods["max_prob"].applies
+    assert "token/action_top_logprob" in res.methods["max_prob"].reason
+    assert res.methods["mahalanobis"].applies and np.isfinite(res.methods["mahalanobis"].summary.auc_unseen.mean)

@@ -28,7 +28,7 @@ import numpy as np
 
 from safe_jax import atomic, conformal, early, early_report, evaluate, metrics, splits
 from safe_jax.baselines import registry
-from safe_jax.baselines.common import cumsum_scores
+from safe_jax.baselines.common import BaselineInputError, cumsum_scores
 from safe_jax.results import CPMetrics, GridPoint, MeanStd, MethodResult, SeedResult
 from safe_jax.store import RolloutBatch
 
@@ -264,13 +264,19 @@ def run_baselines(
         why_extra = next((r for x in extras if (r := m.why_not(next(iter(x.values())))) is not None), None)
         if why_extra is not None:
             extra_missing[m.key] = why_extra
-        for sp in split_list:
-            sub_opts = dataclasses.replace(options, seed=options.seed + sp.seed)
-            res, sel = evaluate_selected(m, batches, sp, t_task, alphas, sub_opts,
-                                         extras if why_extra is None else (), alpha=alpha,
-                                         seconds_per_call=seconds_per_call)
-            per_seed.append(res)
-            kept.append(sel)
+        try:
+            for sp in split_list:
+                sub_opts = dataclasses.replace(options, seed=options.seed + sp.seed)
+                res, sel = evaluate_selected(m, batches, sp, t_task, alphas, sub_opts,
+                                             extras if why_extra is None else (), alpha=alpha,
+                                             seconds_per_call=seconds_per_call)
+                per_seed.append(res)
+                kept.append(sel)
+        except BaselineInputError as e:  # the store lacks what this variant needs: a "–" row, the others still run
+            rows[m.key] = MethodResult.not_applicable(m.name, m.key, m.group, str(e), alpha, **common)
+            if log:
+                log(f"{m.name}: {NOT_APPLICABLE} ({e})")
+            continue
         if extra_evals is not None and why_extra is None:
             selected[m.key] = tuple(kept)
         row = MethodResult.of(m.name, m.key, m.group, per_seed, alpha, seconds=time.perf_counter() - t0, **common)
