@@ -201,6 +201,11 @@ def test_cli_on_a_store(tmp_path):
     assert not res.methods["action_var"].applies
     assert len(res.methods["mahalanobis"].per_seed[0].grid_auc_seen) == 4
     assert (tmp_path / "out" / "table.md").read_text().count("| – | – |") == 1
+    # the authors' token variant needs the action-id stats this store lacks: a "–" row that says so
+    off = cli.main(["--store", str(tmp_path / "store"), "--out", str(tmp_path / "off"), "--seeds", "0",
+                    "--methods", "mahalanobis,max_prob", "--baselines-as", "official"])
+    assert not off.methods["max_prob"].applies and "action_top_logprob" in off.methods["max_prob"].reason
+    assert off.methods["mahalanobis"].applies
 
 
 def test_an_operating_alpha_outside_the_grid_is_calibrated_and_reported(batch):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 import dataclasses
+from typing import Literal
 
 from safe_jax import checks
 from safe_jax.baselines import harness, registry
@@ -40,6 +41,8 @@ class BaselinesArgs:
     """Optimisation steps of RND / LogpZO."""
     chunk: int = registry.BaselineOptions.chunk
     """Eval rows per distance block (memory vs speed)."""
+    baselines_as: Literal["paper", "official"] = "paper"
+    """'paper': the methods as the paper describes them; 'official': the authors' code's variants (docs/fidelity.md)"""
 
     def __post_init__(self):
         checks.seeds(self.seeds)
@@ -50,7 +53,8 @@ class BaselinesArgs:
 
 def run(args: BaselinesArgs) -> dict:
     batches = load_for_baselines(args.store, args.features)
-    opts = registry.BaselineOptions(chunk=args.chunk, ood=dataclasses.replace(OODConfig(), steps=args.ood_steps))
+    opts = registry.BaselineOptions(chunk=args.chunk, ood=dataclasses.replace(OODConfig(), steps=args.ood_steps),
+                                    flavour=args.baselines_as)
     results = harness.run_baselines(batches, seeds=args.seeds, methods=args.methods, alphas=args.alphas, options=opts)
     paths = harness.save_report(results, args.out)
     print(harness.format_table(results))
