@@ -49,3 +49,30 @@ def test_real_rollouts_are_not_reported_as_synthetic(store, tmp_path):
 
     assert not synthetic.is_synthetic(load_rollouts(store))
     assert synthetic.is_synthetic(load_rollouts(synthetic.write_store(tmp_path / "syn")))
+
+
+def test_every_embedded_rollout_carries_its_failure_mode_and_the_privileged_state_behind_it(store):
+    """v2: the labels early.measure and the per-mode tables read, recomputable from the stored arrays."""
+    recs = read_manifest(store) + [r for s in demo.embedded_shifts() for r in read_manifest(s)]
+    modes = {r["failure_mode"] for r in recs}
+    assert "success" in modes and len(modes - {"success"}) >= 3
+    assert all((r["failure_mode"] == "success") == bool(r["success"]) for r in recs)
+    batch = load_rollouts(store, extras=("privileged/obj_pos",))
+    assert batch.extras["privileged/obj_pos"].shape[:2] == batch.features.shape[:2]
+
+
+def test_embedded_perturbed_stores_map_onto_the_base_tasks(store):
+    """Each LIBERO-PRO variant store: its rollouts name their variant and a base task the base store has,
+    and the demo's three-axis loader accepts them (the same feature, a base-task mapping)."""
+    from safe_jax.commands.evaluate import load_shifted
+
+    shifts = demo.embedded_shifts()
+    assert len(shifts) >= 2
+    base = load_rollouts(store)
+    base_tasks = set(base.task_ids.tolist())
+    for s in shifts:
+        recs = read_manifest(s)
+        assert {r["suite_base"] for r in recs} == {"libero_object"} and len({r["suite_variant"] for r in recs}) == 1
+        assert {r["base_task_id"] for r in recs} <= base_tasks
+    shifted = load_shifted(store, shifts, {base.feature_name: base}, ())
+    assert set(shifted) == {base.feature_name}

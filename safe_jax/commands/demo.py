@@ -11,7 +11,7 @@ from typing import Annotated
 import tyro
 
 from safe_jax import evaluate, training
-from safe_jax.commands.evaluate import baseline_extras, run_evaluation
+from safe_jax.commands.evaluate import baseline_extras, load_shifted, run_evaluation
 
 # Shorter than the paper's protocol so the demo fits minutes on 2 CPU cores: 300 epochs (paper:
 # 1000); SAFE-LSTM's recurrence dominates CPU time and it converges in far fewer epochs here;
@@ -31,6 +31,8 @@ class Demo:
     baselines: bool = True
     data: Path | None = None
     """rollout store to use instead of the embedded default"""
+    axes: bool = True
+    """with the embedded default: also the three axes on the embedded LIBERO-PRO stores (axes.md)"""
     protocol: Annotated[evaluate.ProtocolConfig, tyro.conf.OmitArgPrefixes] = DEMO_PROTOCOL
 
 
@@ -38,6 +40,12 @@ def embedded_default() -> Path | None:
     """A rollout store shipped inside the package (real LIBERO rollouts), if there is one."""
     p = Path(__file__).parent.parent / "data" / "default_store"
     return p if (p / "episodes").is_dir() else None
+
+
+def embedded_shifts() -> tuple[Path, ...]:
+    """The embedded default's perturbed-variant stores (``data/default_shift/<variant>``), if any."""
+    root = Path(__file__).parent.parent / "data" / "default_shift"
+    return tuple(sorted(p for p in root.iterdir() if (p / "episodes").is_dir())) if root.is_dir() else ()
 
 
 def describe_embedded(store: Path) -> str:
@@ -61,7 +69,9 @@ def run(a: Demo):
         name = "embedded synthetic default (safe_jax.synthetic)"
     extras = baseline_extras(store) if a.baselines else ()
     batch = load_rollouts(store, None, extras=extras)
-    return run_evaluation(batch, a.out, a.protocol, baselines=a.baselines, store_name=name)
+    shifts = embedded_shifts() if a.data is None and a.axes and store == embedded_default() else ()
+    shifted = load_shifted(store, shifts, {batch.feature_name: batch}, extras) if shifts else None
+    return run_evaluation(batch, a.out, a.protocol, baselines=a.baselines, store_name=name, shifted=shifted)
 
 
 def main(argv: Sequence[str]):
