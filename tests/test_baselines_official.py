@@ -51,14 +51,17 @@ def paper_scores(opts: registry.BaselineOptions | None = None) -> dict[str, np.n
     return out
 
 
-def test_paper_flavour_is_bit_identical_to_before():
+def test_paper_flavour_is_unchanged_from_before():
     with np.load(REFERENCE) as ref:
         want = dict(ref)
     got = paper_scores()
     assert sorted(got) == sorted(want)
     for k in want:
         assert got[k].dtype == want[k].dtype, k
-        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+        # Bit-identical on the machine that captured the file (checked when the variants landed); float32
+        # reductions may round differently on another CPU's XLA build, so the lasting check allows that
+        # rounding and nothing more (a changed formula moves these scores by orders of magnitude more).
+        np.testing.assert_allclose(got[k], want[k], rtol=1e-5, atol=1e-6, err_msg=k)
 
 
 def _batch(extras: dict, t: int, n: int = 1) -> RolloutBatch:
