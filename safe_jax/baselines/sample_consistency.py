@@ -40,14 +40,19 @@ ACTION_GROUPS = {
 GROUPED_ACTION_DIM = 7
 
 
-def total_variation(samples: StepSamples, group: str = "action") -> EvalScores:
-    """``trace(cov)`` over the K samples of each step for one action group."""
+def _checked(samples: StepSamples, group: str, groups: dict) -> tuple[np.ndarray, slice | None]:
+    """``samples`` as float32 [M, K, H, a] and ``group``'s slice in ``groups``, or one ValueError line."""
     samples = np.asarray(samples, np.float32)
     if samples.ndim != 4:
         raise ValueError(f"samples must be [M, K, H, a], got {samples.shape}")
-    if group not in ACTION_GROUPS:
-        raise ValueError(f"unknown action group {group!r}; expected one of {tuple(ACTION_GROUPS)}")
-    sl = ACTION_GROUPS[group]
+    if group not in groups:
+        raise ValueError(f"unknown action group {group!r}; expected one of {tuple(groups)}")
+    return samples, groups[group]
+
+
+def total_variation(samples: StepSamples, group: str = "action") -> EvalScores:
+    """``trace(cov)`` over the K samples of each step for one action group."""
+    samples, sl = _checked(samples, group, ACTION_GROUPS)
     if sl is not None:
         if samples.shape[-1] != GROUPED_ACTION_DIM:
             raise ValueError(f"the {group} group needs {GROUPED_ACTION_DIM}-D actions, got a={samples.shape[-1]}")
@@ -70,12 +75,7 @@ def official_total_variation(samples: StepSamples, group: str = "action") -> Eva
     """The authors' code's ``trace(cov)`` of one group: :data:`OFFICIAL_FLAT_GROUPS` on the flattened
     chunk, so translation / rotation use horizon step 0 only and "gripper" is the rest of the chunk
     (the paper's variant, :func:`total_variation`, keeps every horizon step of each group)."""
-    samples = np.asarray(samples, np.float32)
-    if samples.ndim != 4:
-        raise ValueError(f"samples must be [M, K, H, a], got {samples.shape}")
-    if group not in OFFICIAL_FLAT_GROUPS:
-        raise ValueError(f"unknown action group {group!r}; expected one of {tuple(OFFICIAL_FLAT_GROUPS)}")
-    sl = OFFICIAL_FLAT_GROUPS[group]
+    samples, sl = _checked(samples, group, OFFICIAL_FLAT_GROUPS)
     flat = samples.reshape(*samples.shape[:2], -1)
     if sl is not None:
         if samples.shape[-1] != GROUPED_ACTION_DIM:
