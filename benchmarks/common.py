@@ -22,11 +22,15 @@ def load_average() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def interleaved(fns: dict[str, Callable[[], object]], *, warmup: int = 2, reps: int = 7) -> dict[str, dict]:
+def interleaved(fns: dict[str, Callable[[], object]], *, warmup: int = 2, reps: int = 7,
+                settle_s: float = 0.0) -> dict[str, dict]:
     """Time each callable ``reps`` times, round-robin (A, B, C, A, B, C, ...) after ``warmup``
     rounds, so drift in machine load hits every variant alike. Each callable must block until
-    its result is ready. Returns per variant the median, its 95 % bootstrap interval, the min and
-    all samples in milliseconds, and the load average when the timed rounds began and ended."""
+    its result is ready. ``settle_s`` sleeps (untimed) before every timed call: an arm that runs
+    right after another framework's (XLA's thread pool, then PyTorch's) is slowed by it for a
+    while after it returns (docs/benchmarks/README, "Reading training.md"). Returns per
+    variant the median, its 95 % bootstrap interval, the min and all samples in milliseconds, and
+    the load average when the timed rounds began and ended."""
     for _ in range(warmup):
         for f in fns.values():
             f()
@@ -34,6 +38,8 @@ def interleaved(fns: dict[str, Callable[[], object]], *, warmup: int = 2, reps: 
     samples = {k: [] for k in fns}
     for _ in range(reps):
         for k, f in fns.items():
+            if settle_s:
+                time.sleep(settle_s)
             t = time.perf_counter()
             f()
             samples[k].append((time.perf_counter() - t) * 1e3)

@@ -45,6 +45,8 @@ class Args:
     paper_epochs: int = 1
     reps: int = 5
     torch_threads: int = 2
+    settle_s: float = 1.0
+    """untimed pause before each timed arm, so neither framework's threads slow the other's run"""
     paper_rollouts: int = 210  # LIBERO: 7 seen tasks × 50 × 60%
     paper_steps: int = 104  # libero_10's 520 env steps / replan 5
     paper_dim: int = 2048
@@ -66,7 +68,7 @@ def paper_rows(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return x, np.ones(x.shape[:2], bool), rng.integers(0, 2, args.paper_rollouts).astype(np.int32)
 
 
-def compare(kind: str, rows, grid: training.Grid, epochs: int, reps: int) -> dict:
+def compare(kind: str, rows, grid: training.Grid, epochs: int, reps: int, settle_s: float) -> dict:
     x, mask, labels = rows
     cfg = DetectorConfig(kind=kind, input_dim=x.shape[-1])
     train_cfg = training.TrainConfig(epochs=epochs)
@@ -79,7 +81,7 @@ def compare(kind: str, rows, grid: training.Grid, epochs: int, reps: int) -> dic
         for i in range(len(grid)):
             torch_reference.train(kind, x, mask, labels, epochs=epochs, **grid.config(i))
 
-    timings = common.interleaved({"jax": jax_arm, "torch": torch_arm}, warmup=1, reps=reps)
+    timings = common.interleaved({"jax": jax_arm, "torch": torch_arm}, warmup=1, reps=reps, settle_s=settle_s)
     out = {"configs": len(grid), "epochs": epochs, "rows": list(x.shape)}
     for arm, t in timings.items():
         seconds = [v / 1e3 for v in t["samples_ms"]]
@@ -111,7 +113,7 @@ def main(args: Args) -> dict:
         lrs = tuple(float(v) for v in np.geomspace(1e-4, 3e-3, n_configs))
         grid = training.Grid(lrs, (1e-2,) * n_configs, tuple(range(n_configs)))
         for kind in args.models:
-            r = compare(kind, rows, grid, epochs, args.reps)
+            r = compare(kind, rows, grid, epochs, args.reps, args.settle_s)
             figs["results"][f"{size}/{kind}"] = r
             j, t = r["jax"], r["torch"]
             ratio = common.effect_text(r["torch_over_jax"], r["torch_over_jax_ci95"],
@@ -125,7 +127,8 @@ def main(args: Args) -> dict:
     notes = [f"Load average before the run: {load_before[0]:.2f} (1 min) on {os.cpu_count()} cores"
              + (" — the machine was loaded: ratios are indicative only, re-run on an idle machine."
                 if load_before[0] > 0.5 * (os.cpu_count() or 1) else "."),
-             "Arms interleaved (JAX, PyTorch, ...) after one warm-up round; the ratio is the median over rounds of "
+             f"Arms interleaved (JAX, PyTorch, ...) after one warm-up round, {args.settle_s:g} s untimed pause before "
+             "each; the ratio is the median over rounds of "
              "PyTorch / JAX within a round, \"within noise\" when its 95 % bootstrap interval holds 1. The JAX arm "
              "is one vmapped program over the configs, the PyTorch arm one model per config "
              f"(torch threads {args.torch_threads}). Preset search "

@@ -2,16 +2,18 @@
 
 import json
 
+import jax
 import pytest
 
-from benchmarks import common
+from benchmarks import common, training_bound, xla_versions
 from benchmarks import conformal as bench_cp
 from benchmarks import training as bench_train
 
 
 def test_training_benchmark_writes_figures(tmp_path):
     figs = bench_train.main(bench_train.Args(out=tmp_path, sizes=("paper",), grid=2, paper_grid=2, epochs=1,
-                                             paper_epochs=1, reps=2, paper_rollouts=6, paper_steps=4, paper_dim=8))
+                                             paper_epochs=1, reps=2, paper_rollouts=6, paper_steps=4, paper_dim=8,
+                                             settle_s=0.0))
     data = json.loads((tmp_path / "training.json").read_text())
     assert data["machine"]["cores"] >= 1
     for kind in ("mlp", "lstm"):
@@ -48,3 +50,42 @@ def test_noise_helpers_mark_an_interval_holding_the_null_as_within_noise():
     slowdown = common.unpaired_difference([20.0, 21.0, 22.0, 20.5, 21.5], [10.0, 11.0, 12.0, 10.5, 11.5])
     assert not slowdown["within_noise"] and slowdown["median_ms"] == pytest.approx(10.0)
     assert len(common.load_average()) == 3
+
+
+def test_interleaved_pauses_untimed_before_every_timed_call_and_never_in_warmup(monkeypatch):
+    pauses, order = [], []
+    monkeypatch.setattr(common.time, "sleep", lambda s: (pauses.append(s), order.append("pause")))
+    fns = {"a": lambda: order.append("a"), "b": lambda: order.append("b")}
+    common.interleaved(fns, warmup=1, reps=3, settle_s=0.25)
+    assert pauses == [0.25] * 6
+    assert order == ["a", "b"] + ["pause", "a", "pause", "b"] * 3
+    pauses.clear()
+    common.interleaved(fns, warmup=1, reps=2)
+    assert pauses == []
+
+
+def test_lstm_flop_count_matches_the_hand_count():
+    # embedded rows [66, 56, 64], H = 256: recurrent product forward + input and weight gradients
+    # (3 × 2·66·56·256·1024) and the input projection forward + weight gradient (2 × 2·66·56·64·1024).
+    assert training_bound.lstm_flops_per_config_epoch(66, 56, 64) == 5_813_305_344 + 968_884_224
+
+
+def test_training_bound_writes_both_parts(tmp_path, monkeypatch):
+    monkeypatch.setattr(training_bound, "SHAPES", (("tiny", 2, 4, 8, 16), ("tiny unbatched", 0, 4, 8, 16)))
+    figs = training_bound.main(training_bound.Args(out=tmp_path, reps=2, sample_gflop=1e-6, grids=(2,), epochs=1,
+                                                   grid_reps=1, settle_s=0.0))
+    data = json.loads((tmp_path / "training_bound.json").read_text())
+    assert set(data["matmuls"]) == {"tiny", "tiny unbatched"} and data["matmuls"]["tiny"]["calls"] == 1
+    assert all(v["gflops"]["jax"] > 0 and v["gflops"]["torch"] > 0 for v in data["matmuls"].values())
+    assert set(data["grid"]) >= {"jax × 2", "PyTorch × 1", "flops_per_config_epoch"}
+    assert data["grid"]["rows"] == [66, 56, 64] and figs["grid"]["jax × 2"]["configs"] == 2
+    assert "| jax × 2 | 2 |" in (tmp_path / "training_bound.md").read_text()
+
+
+def test_xla_versions_appends_one_line_per_run_and_tables_them_all(tmp_path, monkeypatch):
+    monkeypatch.setattr(xla_versions, "SIZES", {"embedded": (2, 3, 4, 5, 1)})
+    xla_versions.main(["--out", str(tmp_path), "--reps", "1"])
+    text = xla_versions.main(["--out", str(tmp_path), "--reps", "1"])
+    lines = (tmp_path / "xla_versions.jsonl").read_text().splitlines()
+    assert len(lines) == 2 and json.loads(lines[0])["shape"] == [2, 3, 4, 5, 1]
+    assert text.count(f"| {jax.__version__} | embedded [2, 3, 4, 5, 1] |") == 2
