@@ -72,15 +72,14 @@ def main(args: Args) -> dict:
 
     def send_big():
         nonlocal closed_code
-        ws = websockets.sync.client.connect(f"ws://127.0.0.1:{server.port}", compression=None, max_size=None)
-        msgpack_numpy.unpackb(ws.recv())
-        try:
-            ws.send(frame)
-            ws.recv(timeout=60)
-        except websockets.exceptions.ConnectionClosed as e:
-            closed_code = None if e.rcvd is None else e.rcvd.code
-        finally:
-            ws.close()
+        with websockets.sync.client.connect(f"ws://127.0.0.1:{server.port}", compression=None,
+                                            max_size=None) as ws:
+            msgpack_numpy.unpackb(ws.recv())
+            try:
+                ws.send(frame)
+                ws.recv(timeout=60)
+            except websockets.exceptions.ConnectionClosed as e:
+                closed_code = None if e.rcvd is None else e.rcvd.code
 
     t = threading.Thread(target=send_big)
     t.start()

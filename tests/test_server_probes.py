@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import threading
 import urllib.request
+import warnings
 
 import numpy as np
 import pytest
@@ -68,7 +69,8 @@ def canary(server):
 
 def _raw(server, key=KEY):
     ws = websockets.sync.client.connect(f"ws://127.0.0.1:{server.port}", compression=None, max_size=None,
-                                        additional_headers={"Authorization": f"Api-Key {key}"}, open_timeout=30)
+                                        additional_headers={"Authorization": f"Api-Key {key}"},
+                                        open_timeout=30).__enter__()  # held open: entered, closed by the caller
     msgpack_numpy.unpackb(ws.recv(timeout=30))  # metadata
     return ws
 
@@ -132,12 +134,15 @@ def test_the_collector_sends_the_api_key_and_a_wrong_one_is_one_clear_error(serv
     from libero_runner.collection.policies import PolicySpec, PolicyUnreachable, make_policy
 
     monkeypatch.setenv("SAFE_JAX_API_KEY", KEY)
-    served = make_policy(PolicySpec(url=f"ws://127.0.0.1:{server.port}", connect_attempts=1))
-    try:
-        reply = served.infer(tiny.libero_example(0))
-        assert reply["actions"].shape == (10, 7)
-    finally:
-        served.close()
+    with warnings.catch_warnings():
+        # websockets >= 17.1 deprecates a held bare connect(); the collector's connection must not be one
+        warnings.filterwarnings("error", message=r"connect\(\) must be used as a context manager")
+        served = make_policy(PolicySpec(url=f"ws://127.0.0.1:{server.port}", connect_attempts=1))
+        try:
+            reply = served.infer(tiny.libero_example(0))
+            assert reply["actions"].shape == (10, 7)
+        finally:
+            served.close()
     with pytest.raises(PolicyUnreachable, match=r"refused the API key \(HTTP 401\).*--policy.api-key"):
         make_policy(PolicySpec(url=f"ws://127.0.0.1:{server.port}", api_key="wrong-key", connect_attempts=3,
                                retry_backoff_s=30.0))  # a retry would sleep 30 s; the refusal must come first

@@ -183,10 +183,12 @@ class WebsocketPolicy:
             if attempt:
                 time.sleep(self._backoff_s * attempt)
             try:
+                # Entered as a context manager (closed in close()): websockets >= 17.1 deprecates
+                # holding a bare connect(), whose future default is a reconnecting iterator.
                 ws = websockets.sync.client.connect(
                     self.url, compression=None, max_size=None, open_timeout=self._open_timeout_s,
                     additional_headers=self._headers,
-                )
+                ).__enter__()
                 self.metadata = self._msgpack.unpackb(ws.recv(timeout=self._open_timeout_s))
                 self._ws = ws
                 return
