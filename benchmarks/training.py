@@ -68,6 +68,12 @@ def paper_rows(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return x, np.ones(x.shape[:2], bool), rng.integers(0, 2, args.paper_rollouts).astype(np.int32)
 
 
+def speed_grid(n_configs: int) -> training.Grid:
+    """The configurations a speed benchmark trains: lr log-spaced over [1e-4, 3e-3], λ 1e-2, seeds 0..n-1."""
+    lrs = tuple(float(v) for v in np.geomspace(1e-4, 3e-3, n_configs))
+    return training.Grid(lrs, (1e-2,) * n_configs, tuple(range(n_configs)))
+
+
 def compare(kind: str, rows, grid: training.Grid, epochs: int, reps: int, settle_s: float) -> dict:
     x, mask, labels = rows
     cfg = DetectorConfig(kind=kind, input_dim=x.shape[-1])
@@ -110,8 +116,7 @@ def main(args: Args) -> dict:
     for size in args.sizes:
         rows = embedded_rows() if size == "embedded" else paper_rows(args)
         n_configs, epochs = (args.grid, args.epochs) if size == "embedded" else (args.paper_grid, args.paper_epochs)
-        lrs = tuple(float(v) for v in np.geomspace(1e-4, 3e-3, n_configs))
-        grid = training.Grid(lrs, (1e-2,) * n_configs, tuple(range(n_configs)))
+        grid = speed_grid(n_configs)
         for kind in args.models:
             r = compare(kind, rows, grid, epochs, args.reps, args.settle_s)
             figs["results"][f"{size}/{kind}"] = r

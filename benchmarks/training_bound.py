@@ -25,7 +25,7 @@ import numpy as np
 import tyro
 
 from benchmarks import common, torch_reference
-from benchmarks.training import embedded_rows
+from benchmarks.training import embedded_rows, speed_grid
 from safe_jax.method import training
 from safe_jax.method.detectors import DetectorConfig
 
@@ -91,10 +91,11 @@ def part_matmuls(args: Args) -> tuple[dict, list[str]]:
     figs = {}
     lines = ["| shape | JAX GFLOP/s | PyTorch GFLOP/s | PyTorch / JAX per round | load |", "|---|---|---|---|---|"]
     for name, batch, m, k, n in SHAPES:
-        calls = max(1, round(args.sample_gflop * 1e9 / (2.0 * max(batch, 1) * m * k * n)))
+        per_call = 2.0 * max(batch, 1) * m * k * n
+        calls = max(1, round(args.sample_gflop * 1e9 / per_call))
         timings = common.interleaved(matmul_arms(batch, m, k, n, calls), warmup=2, reps=args.reps,
                                      settle_s=args.settle_s)
-        flops = 2.0 * max(batch, 1) * m * k * n * calls
+        flops = per_call * calls
         rate = {arm: flops / (t["median_ms"] / 1e3) / 1e9 for arm, t in timings.items()}
         ratio = common.paired_ratio(timings["jax"]["samples_ms"], timings["torch"]["samples_ms"])
         figs[name] = {"shape": [batch, m, k, n], "calls": calls, "gflops": rate, "timings": timings,
@@ -112,7 +113,7 @@ def part_grid(args: Args) -> tuple[dict, list[str]]:
     train_cfg = training.TrainConfig(epochs=args.epochs)
     arms = {}
     for g in args.grids:
-        grid = training.Grid(tuple(float(v) for v in np.geomspace(1e-4, 3e-3, g)), (1e-2,) * g, tuple(range(g)))
+        grid = speed_grid(g)
 
         def jax_arm(grid=grid):
             jax.block_until_ready(training.train_grid(cfg, grid, x, mask, labels, train_cfg, chunks=1,
