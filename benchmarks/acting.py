@@ -43,9 +43,9 @@ class Args:
 
 
 def _policies(args: Args) -> dict:
-    from openpi_hooks.models import tiny
     from openpi_hooks.serving.on_flag import OnFlagConfig
     from openpi_hooks.serving.policy import MonitoredPolicy
+    from openpi_hooks.small_models import tiny
     from safe_jax.method import monitor as monitor_lib
 
     base = tiny.make_tiny_libero_policy("pi0", seed=args.seed)
@@ -58,7 +58,7 @@ def _policies(args: Args) -> dict:
 
 
 def latency(arms: dict, args: Args) -> dict:
-    from openpi_hooks.models import tiny
+    from openpi_hooks.small_models import tiny
 
     obs = {**tiny.libero_example(args.seed), wire.EPISODE_ID: "bench"}
     for policy in arms.values():  # compile
@@ -78,7 +78,7 @@ def latency(arms: dict, args: Args) -> dict:
 
 
 def candidate_spread(policy, args: Args) -> dict:
-    from openpi_hooks.models import tiny
+    from openpi_hooks.small_models import tiny
 
     previous = 0.0
     within, plain, gain = [], [], []

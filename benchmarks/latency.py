@@ -1,7 +1,7 @@
 """What the fused SAFE monitor adds to a policy call (figure 1) and what K action samples cost
 (figure 2), for π0 and π0-FAST, measured side by side in one run.
 
-    python -m benchmarks.latency --size tiny --out docs/benchmarks         # openpi_hooks.models.tiny models
+    python -m benchmarks.latency --size tiny --out docs/benchmarks         # openpi_hooks.small_models.tiny models
     python -m benchmarks.latency --size full --reps 3 --out runs/bench     # default Pi0Config / Pi0FASTConfig
 
 Variants, all ``jax.jit``-ed with the model state as an argument (as openpi's ``module_jit`` does):
@@ -72,7 +72,7 @@ PAPER_K10_PCT = {"pi0": 152.0, "pi0_fast": 221.0}  # 10 samples vs 1, the paper'
 class Args:
     out: Path = Path("runs/bench")
     size: Literal["tiny", "full"] = "tiny"
-    """tiny: openpi_hooks.models.tiny models; full: openpi's default Pi0Config() / Pi0FASTConfig(), random weights"""
+    """tiny: small_models.tiny models; full: openpi's default Pi0Config() / Pi0FASTConfig(), random weights"""
     models: tuple[Kind, ...] = ("pi0", "pi0_fast")
     detectors: tuple[Detector, ...] = ("mlp", "lstm")
     """detectors timed fused and separate (each adds two compiled programs)"""

@@ -36,7 +36,7 @@ def _normal(key, shape, dtype, std):
 def make_model(kind: Kind, size: str, seed: int, param_dtype: str, compute_dtype: str | None = None):
     """(model, config). Full size: openpi's default config (its ``dtype`` set to ``compute_dtype`` when
     given), random weights in ``param_dtype``."""
-    from openpi_hooks.models import tiny
+    from openpi_hooks.small_models import tiny
 
     if size == "tiny":
         return {"pi0": tiny.make_tiny_pi0, "pi05": tiny.make_tiny_pi05, "pi0_fast": tiny.make_tiny_pi0_fast}[kind](seed)

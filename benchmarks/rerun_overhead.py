@@ -3,8 +3,9 @@
     python -m benchmarks.rerun_overhead --out docs/benchmarks
 
 Variants, timed interleaved (:func:`benchmarks.common.interleaved`) on the same
-:class:`openpi_hooks.serving.policy.MonitoredPolicy` (a tiny LIBERO π0 from :mod:`openpi_hooks.models.tiny`, with the
-LIBERO transforms, and a random detector fused into its jitted step), batch 1, two 224×224 camera images:
+:class:`openpi_hooks.serving.policy.MonitoredPolicy` (a tiny LIBERO π0 from
+:mod:`openpi_hooks.small_models.tiny`, with the LIBERO transforms, and a random detector fused into its
+jitted step), batch 1, two 224×224 camera images:
 
 - ``off``: ``policy.infer(obs)``, what the server runs today;
 - ``on``: ``policy.infer(obs)`` then :meth:`openpi_hooks.serving.rerun_log.RerunLogger.log_call` with the
@@ -48,9 +49,9 @@ class Args:
 def main(args: Args) -> dict:
     import jax
 
-    from openpi_hooks.models import tiny
     from openpi_hooks.serving import rerun_log
     from openpi_hooks.serving.policy import MonitoredPolicy
+    from openpi_hooks.small_models import tiny
     from safe_jax.method.monitor import Monitor
     from safe_jax.shared import wire
 

@@ -45,9 +45,9 @@ def main(args: Args) -> dict:
     import websockets.exceptions
     import websockets.sync.client
 
-    from openpi_hooks.models import tiny
     from openpi_hooks.serving.policy import MonitoredPolicy
     from openpi_hooks.serving.server import MonitoredPolicyServer, serve_in_thread
+    from openpi_hooks.small_models import tiny
 
     policy = MonitoredPolicy(tiny.make_tiny_libero_policy("pi0", seed=0), episode_idle_s=None)
     server = MonitoredPolicyServer(policy, host="127.0.0.1", port=0, max_message_mb=args.max_message_mb)

@@ -15,9 +15,9 @@ Modules (import what you need; each pulls in openpi):
   ``openpi_hooks.serving.self_check`` (what ``serve`` verifies before it listens)
 - ``openpi_hooks.serving.client.MonitoredClientPolicy``: openpi's client whose ``reset()`` starts a monitor episode
   (needs only ``openpi_client``, no openpi)
-- ``openpi_hooks.models.tiny``: random-weight tiny models of the real classes, tokenizers, LIBERO policies (tests,
-  ``policy:tiny``)
-- ``openpi_hooks.models.siglip_variant.SiglipVariantPi0`` (π0 with a small SigLIP) and
-  ``openpi_hooks.models.local_tokenizer.LocalPaligemmaTokenizer`` (no download): shared by ``tiny`` and the organism
+- ``openpi_hooks.small_models``: small models of the real openpi classes built here: ``tiny`` (random
+  weights: tests, ``policy:tiny``), ``siglip_variant`` (π0 with a small SigLIP), ``local_tokenizer`` and
+  ``fast_codec`` (no download), and the trained model organism (``organism_model``, ``organism_checkpoint``:
+  ``policy:organism``)
 - the ``safe/*`` keys of requests, replies and metadata: :mod:`safe_jax.shared.wire`
 """

@@ -28,7 +28,7 @@ BAND_LEN = 4  # short, so an episode runs past the band's end
 
 def _tiny():
     # openpi is an optional extra: only the openpi tests (which skip without it) ask for these fixtures
-    from openpi_hooks.models import tiny
+    from openpi_hooks.small_models import tiny
 
     return tiny
 

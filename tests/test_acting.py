@@ -15,10 +15,10 @@ import jax.numpy as jnp  # noqa: E402
 
 from openpi_hooks.models import candidates as candidate_lib  # noqa: E402
 from openpi_hooks.models import features as hook_features  # noqa: E402
-from openpi_hooks.models import tiny  # noqa: E402
 from openpi_hooks.serving import serve as serve_cli  # noqa: E402
 from openpi_hooks.serving.on_flag import OnFlagConfig, libero_hold  # noqa: E402
 from openpi_hooks.serving.policy import MonitoredPolicy  # noqa: E402
+from openpi_hooks.small_models import tiny  # noqa: E402
 from safe_jax.method import acting  # noqa: E402
 from safe_jax.method import monitor as monitor_lib  # noqa: E402
 from safe_jax.shared import wire  # noqa: E402

@@ -49,9 +49,9 @@ def test_the_old_flag_names_set_the_nested_configs():
 
 @pytest.mark.skipif(importlib.util.find_spec("openpi") is None, reason="the organism's configs import openpi")
 def test_organism_train_takes_model_spec_and_optim_config_with_their_flag_names():
-    from libero_runner.organism.model import ModelSpec
     from libero_runner.organism.train import OptimConfig
     from libero_runner.organism.train_cli import Train as OrganismTrain
+    from openpi_hooks.small_models.organism_model import ModelSpec
 
     default = tyro.cli(OrganismTrain, args=["--demos", "d", "--out", "o"])
     # the values the hand-built ModelSpec / OptimConfig of the old CLI had

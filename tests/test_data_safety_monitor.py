@@ -52,8 +52,8 @@ def test_an_inf_threshold_is_reported_and_does_not_poison_later_calls():
 @pytest.mark.openpi
 def test_the_policy_reports_a_nan_detector_through_safe_error():
     pytest.importorskip("openpi")
-    from openpi_hooks.models import tiny
     from openpi_hooks.serving.policy import MonitoredPolicy
+    from openpi_hooks.small_models import tiny
 
     base = tiny.make_tiny_libero_policy("pi0", seed=0)
     dim = 64  # the tiny π0's pre_velocity width

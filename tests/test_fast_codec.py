@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from openpi_hooks.models.fast_codec import CODEC_FILE, FASTCodec, FASTCodecError, dct_coefficients
-from openpi_hooks.models.local_tokenizer import (
+from openpi_hooks.small_models.fast_codec import CODEC_FILE, FASTCodec, FASTCodecError, dct_coefficients
+from openpi_hooks.small_models.local_tokenizer import (
     LocalFASTTokenizer,
     load_sentencepiece,
     sentencepiece_model,

@@ -21,12 +21,12 @@ pytest.importorskip("openpi_client")
 
 from openpi_client import websocket_client_policy  # noqa: E402
 
-from openpi_hooks.models import tiny  # noqa: E402
 from openpi_hooks.serving import serve as serve_cli  # noqa: E402
 from openpi_hooks.serving.client import MonitoredClientPolicy  # noqa: E402
 from openpi_hooks.serving.online_band import OnlineBand  # noqa: E402
 from openpi_hooks.serving.policy import MonitoredPolicy, Session  # noqa: E402
 from openpi_hooks.serving.server import MonitoredPolicyServer, serve_in_thread  # noqa: E402
+from openpi_hooks.small_models import tiny  # noqa: E402
 from safe_jax.method import online  # noqa: E402
 from safe_jax.shared import wire  # noqa: E402
 from safe_jax.shared.errors import ConfigError  # noqa: E402

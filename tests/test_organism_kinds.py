@@ -14,10 +14,10 @@ from openpi import transforms as _transforms  # noqa: E402
 from openpi.models import pi0_fast as _pi0_fast  # noqa: E402
 
 from libero_runner.organism import dataset as D  # noqa: E402
-from libero_runner.organism import model as M  # noqa: E402
 from libero_runner.organism import train as T  # noqa: E402
+from openpi_hooks.small_models import organism_model as M  # noqa: E402
 from safe_jax.rollouts.store import RolloutWriter  # noqa: E402
-from tests.test_organism_train import INSTRUCTIONS, _write_demo  # noqa: E402
+from tests.test_organism_train import INSTRUCTIONS, _write_demo, assert_compact_answers_as_full  # noqa: E402
 
 SPECS = {
     "pi0": M.ModelSpec(action_horizon=4),
@@ -86,7 +86,7 @@ def test_training_sets_per_kind(store):
 @pytest.mark.parametrize("kind", ["pi05", "pi0_fast"])
 def test_two_steps_train_and_the_policy_answers(store, tmp_path, kind):
     from libero_runner.organism.policy import load_policy
-    from openpi_hooks.models import tiny
+    from openpi_hooks.small_models import tiny
 
     spec = SPECS[kind]
     optim = T.OptimConfig(batch_size=2, num_steps=2, warmup_steps=1, seed=0)
@@ -99,3 +99,6 @@ def test_two_steps_train_and_the_policy_answers(store, tmp_path, kind):
     policy = load_policy(out)
     reply = policy.infer(tiny.libero_example(prompt=INSTRUCTIONS[0]))
     assert reply["actions"].shape == (4, 7) and np.all(np.isfinite(reply["actions"]))
+    compact = assert_compact_answers_as_full(out, tmp_path / f"{kind}_compact")
+    if kind == "pi0_fast":  # the codec travels with the compact checkpoint
+        assert M.load_codec(spec, compact / "assets") is not None

@@ -15,9 +15,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from libero_runner.organism import dataset as D  # noqa: E402
-from libero_runner.organism import model as M  # noqa: E402
 from libero_runner.organism import train as T  # noqa: E402
 from libero_runner.organism.demos import DEMO_KIND  # noqa: E402
+from openpi_hooks.small_models import organism_checkpoint as C  # noqa: E402
+from openpi_hooks.small_models import organism_model as M  # noqa: E402
 from safe_jax.rollouts.store import RolloutWriter  # noqa: E402
 
 SPEC = M.ModelSpec()
@@ -89,8 +90,8 @@ def test_training_set_holds_only_successful_seen_demos_through_openpi_transforms
 
 
 def _params_of(out):
-    spec, graphdef, state, norm_stats, tok_path, step = T.load_params(out)
-    return state, graphdef, step
+    o = C.load(out)
+    return o.state, o.graphdef, o.step
 
 
 OPTIM = T.OptimConfig(batch_size=4, num_steps=12, peak_lr=2e-3, warmup_steps=1, seed=0)
@@ -134,8 +135,8 @@ def test_training_lowers_the_loss_and_resumes_exactly(store, trained, tmp_path):
     # the flow-matching loss on the training set (fixed noise and times) fell
     data = D.load_training_set(root, SPEC, tasks=(0, 1))
     batch = jax.tree.map(jnp.asarray, data.batch(np.arange(len(data))))
-    _, init_frozen, init_params = T.split_model(M.make_model(SPEC, seed=0), train_embedding=False)
-    _, trained_frozen, trained_params = T.split_model(_merge(graphdef, a), train_embedding=False)
+    _, init_frozen, init_params = M.split_model(M.make_model(SPEC, seed=0), train_embedding=False)
+    _, trained_frozen, trained_params = M.split_model(_merge(graphdef, a), train_embedding=False)
     rng = jax.random.key(123)
     eval_loss = T.compiled_eval_loss(SPEC)
     before = float(eval_loss(init_params, init_frozen, batch, rng))
@@ -147,7 +148,7 @@ def test_training_lowers_the_loss_and_resumes_exactly(store, trained, tmp_path):
 
     params = openpi_model.restore_params(full_dir / "checkpoints" / "12" / "params", restore_type=np.ndarray)
     assert params["PaliGemma"]["llm"]["embedder"]["input_embedding"].shape[0] == 257152
-    cfg = json.loads((full_dir / T.CONFIG_FILE).read_text())
+    cfg = json.loads((full_dir / C.CONFIG_FILE).read_text())
     assert cfg["tasks"] == [0, 1] and cfg["model"]["siglip_variant"] == "mu/32"
     assert (full_dir / "assets" / "libero_object" / "norm_stats.json").exists()
 
@@ -162,6 +163,77 @@ def _merge(graphdef, state):
     return nnx.merge(graphdef, state)
 
 
+def assert_compact_answers_as_full(full_dir, out):
+    """Writes the compact checkpoint of ``full_dir`` to ``out``; its policy's actions equal the full one's, bit
+    for bit, on three prompts (the frozen embedding rebuilt from the seed, the trained parameters from the npz)."""
+    from openpi_hooks.small_models import tiny
+
+    C.write_compact(full_dir, out)
+    assert C.is_compact(out) and not (out / "checkpoints").exists()
+    full, compact = C.load_policy(full_dir, seed=3), C.load_policy(out, seed=3)
+    for prompt in INSTRUCTIONS.values():
+        a = full.infer(tiny.libero_example(prompt=prompt))["actions"]
+        b = compact.infer(tiny.libero_example(prompt=prompt))["actions"]
+        np.testing.assert_array_equal(a, b)
+    for x, y in zip(jax.tree.leaves(C.load(full_dir).state), jax.tree.leaves(C.load(out).state), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    return out
+
+
+def _served_as_policy_organism(compact):
+    """`safe-jax serve policy:organism --policy.dir DIR` (its start-up self-check included) answers openpi's
+    stock client, and `collect --policy organism:DIR` builds the same policy in-process."""
+    from openpi_client import websocket_client_policy
+
+    from libero_runner.collection.policies import PolicySpec, make_policy
+    from openpi_hooks.serving import serve as serve_cli
+    from openpi_hooks.serving.server import serve_in_thread
+    from openpi_hooks.small_models import tiny
+
+    example = tiny.libero_example(prompt=INSTRUCTIONS[0])
+    server = serve_cli.create_server(serve_cli.Args(host="127.0.0.1", port=0,
+                                                    policy=serve_cli.Organism(dir=compact)))
+    serve_in_thread(server)
+    try:
+        client = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+        assert client.get_server_metadata()["organism_step"] == 12
+        reply = client.infer(example)
+        assert reply["actions"].shape == (SPEC.action_horizon, 7) and np.isfinite(reply["actions"]).all()
+    finally:
+        server.shutdown()
+    in_process = make_policy(PolicySpec(url=f"organism:{compact}"))
+    assert in_process.infer(example)["actions"].shape == (SPEC.action_horizon, 7)
+
+
+@pytest.mark.slow  # a model init per load (the 257k-row embedding) and a sampler compile per policy
+def test_a_compact_checkpoint_answers_bit_identically_and_refuses_what_it_cannot_rebuild(trained, tmp_path):
+    full_dir, _ = trained
+    out = assert_compact_answers_as_full(full_dir, tmp_path / "compact")
+    params_mb = (out / C.COMPACT_PARAMS).stat().st_size / 1e6
+    assert params_mb < 5, params_mb  # the full checkpoint holds the 16.5 M-parameter embedding besides
+    cfg = json.loads((out / C.CONFIG_FILE).read_text())
+    assert cfg["compact"]["step"] == 12 and cfg["compact"]["frozen_seed"] == OPTIM.seed
+
+    _served_as_policy_organism(out)
+
+    with pytest.raises(C.OrganismCheckpointError, match="compact already"):
+        C.write_compact(out, tmp_path / "again")
+    from safe_jax.shared.atomic_dir import OutputExistsError
+
+    with pytest.raises(OutputExistsError):  # nothing is written over without --overwrite
+        C.write_compact(full_dir, out)
+    with pytest.raises(C.OrganismCheckpointError, match="step 12 only"):
+        C.load(out, step=5)
+
+    # another seed would rebuild another embedding: refused in one line, not served with wrong weights
+    cfg["compact"]["frozen_seed"] = 1
+    (out / C.CONFIG_FILE).write_text(json.dumps(cfg))
+    with pytest.raises(C.OrganismCheckpointError, match="differ from the ones it was trained with"):
+        C.load(out)
+    with pytest.raises(C.OrganismCheckpointError, match="not an organism checkpoint"):
+        C.load(tmp_path)
+
+
 @pytest.mark.slow
 @pytest.mark.libero
 def test_trained_organism_runs_in_libero_and_its_rollouts_load(trained, tmp_path):
@@ -170,7 +242,7 @@ def test_trained_organism_runs_in_libero_and_its_rollouts_load(trained, tmp_path
     pytest.importorskip("libero")
     from libero_runner.organism.cli import main
     from libero_runner.organism.policy import load_policy
-    from openpi_hooks.models import tiny
+    from openpi_hooks.small_models import tiny
     from safe_jax.rollouts.store import available_features, load_rollouts, read_manifest
 
     out_dir, _ = trained

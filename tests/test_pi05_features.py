@@ -15,8 +15,8 @@ import jax  # noqa: E402
 from openpi.shared import nnx_utils  # noqa: E402
 
 from openpi_hooks.models import features as hook_features  # noqa: E402
-from openpi_hooks.models import tiny  # noqa: E402
 from openpi_hooks.serving.policy import MonitoredPolicy  # noqa: E402
+from openpi_hooks.small_models import tiny  # noqa: E402
 
 monitor_lib = pytest.importorskip("safe_jax.method.monitor")
 

@@ -18,10 +18,10 @@ pytest.importorskip("libero")
 import jax  # noqa: E402
 from openpi_client import websocket_client_policy  # noqa: E402
 
-from openpi_hooks.models import tiny  # noqa: E402
 from openpi_hooks.serving import serve as serve_cli  # noqa: E402
 from openpi_hooks.serving.policy import DEFAULT_EPISODE_IDLE_S, MonitoredPolicy  # noqa: E402
 from openpi_hooks.serving.server import serve_in_thread  # noqa: E402
+from openpi_hooks.small_models import tiny  # noqa: E402
 
 monitor_lib = pytest.importorskip("safe_jax.method.monitor")
 

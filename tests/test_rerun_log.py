@@ -15,9 +15,9 @@ pytest.importorskip("openpi")
 
 import jax.numpy as jnp  # noqa: E402
 
-from openpi_hooks.models import tiny  # noqa: E402
 from openpi_hooks.serving import rerun_log  # noqa: E402
 from openpi_hooks.serving.policy import MonitoredPolicy  # noqa: E402
+from openpi_hooks.small_models import tiny  # noqa: E402
 from safe_jax.evaluation.rerun_view import read_columns  # noqa: E402
 from safe_jax.method import monitor as monitor_lib  # noqa: E402
 from safe_jax.shared import wire  # noqa: E402

@@ -19,10 +19,10 @@ from openpi_client import websocket_client_policy  # noqa: E402
 # the same planted detector as the logger's own tests (a band no score reaches before call FLAG_AT)
 from test_rerun_log import FLAG_AT, _planted_monitor  # noqa: E402
 
-from openpi_hooks.models import tiny  # noqa: E402
 from openpi_hooks.serving import rerun_log  # noqa: E402
 from openpi_hooks.serving.policy import MonitoredPolicy  # noqa: E402
 from openpi_hooks.serving.server import MonitoredPolicyServer, serve_in_thread  # noqa: E402
+from openpi_hooks.small_models import tiny  # noqa: E402
 from safe_jax.evaluation.rerun_view import read_columns  # noqa: E402
 from safe_jax.shared import wire  # noqa: E402
 

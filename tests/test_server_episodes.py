@@ -17,10 +17,10 @@ pytest.importorskip("openpi_client")
 import jax  # noqa: E402
 from openpi_client import websocket_client_policy  # noqa: E402
 
-from openpi_hooks.models import tiny  # noqa: E402
 from openpi_hooks.serving.client import MonitoredClientPolicy  # noqa: E402
 from openpi_hooks.serving.policy import MonitoredPolicy, ObservationError, Session  # noqa: E402
 from openpi_hooks.serving.server import MonitoredPolicyServer, serve_in_thread  # noqa: E402
+from openpi_hooks.small_models import tiny  # noqa: E402
 
 monitor_lib = pytest.importorskip("safe_jax.method.monitor")
 

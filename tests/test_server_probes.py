@@ -18,12 +18,12 @@ from openpi_client import msgpack_numpy, websocket_client_policy  # noqa: E402
 import websockets.exceptions  # noqa: E402
 import websockets.sync.client  # noqa: E402
 
-from openpi_hooks.models import tiny  # noqa: E402
-from openpi_hooks.models.siglip_variant import SiglipVariantPi0  # noqa: E402
 from openpi_hooks.serving import recording, self_check  # noqa: E402
 from openpi_hooks.serving import serve as serve_cli  # noqa: E402
 from openpi_hooks.serving.policy import MonitoredPolicy  # noqa: E402
 from openpi_hooks.serving.server import MonitoredPolicyServer, is_loopback, serve_in_thread  # noqa: E402
+from openpi_hooks.small_models import tiny  # noqa: E402
+from openpi_hooks.small_models.siglip_variant import SiglipVariantPi0  # noqa: E402
 
 monitor_lib = pytest.importorskip("safe_jax.method.monitor")
 

@@ -27,10 +27,10 @@ from openpi_client import msgpack_numpy  # noqa: E402
 import websockets.exceptions  # noqa: E402
 import websockets.sync.client  # noqa: E402
 
-from openpi_hooks.models import tiny  # noqa: E402
 from openpi_hooks.serving.episodes import Session  # noqa: E402
 from openpi_hooks.serving.server import MonitoredPolicyServer, serve_in_thread  # noqa: E402
 from openpi_hooks.serving.shutdown import GracefulShutdown  # noqa: E402
+from openpi_hooks.small_models import tiny  # noqa: E402
 from safe_jax.shared import wire  # noqa: E402
 
 pytestmark = pytest.mark.openpi

@@ -42,7 +42,8 @@ class PolicyUnreachable(SafeJaxError, RuntimeError):
 class PolicySpec:
     """Which policy to run. ``--policy ws://host:port`` (a server), ``--policy random`` /
     ``--policy zero`` (no model, fake features: for tests), ``--policy tiny:pi0`` (a random-weight
-    openpi model, in-process), or ``--policy.config NAME --policy.dir CHECKPOINT`` (an openpi
+    openpi model, in-process), ``--policy organism:DIR`` (a model organism trained here, e.g.
+    ``organism:organisms/pi0``, in-process), or ``--policy.config NAME --policy.dir CHECKPOINT`` (an openpi
     policy loaded in this process)."""
 
     url: Annotated[str, tyro.conf.arg(aliases=("--policy",))] = "ws://127.0.0.1:8000"
@@ -120,13 +121,16 @@ def make_policy(spec: PolicySpec) -> Policy:
         return RandomPolicy(zero=url == "zero")
     if url.startswith("tiny:"):  # a random-weight openpi model of the real classes, in-process
         return _in_process_policy(spec, tiny=url[len("tiny:"):])
+    if url.startswith("organism:"):
+        return _in_process_policy(spec, organism=url[len("organism:"):])
     raise ValueError(
         f"unknown policy {url!r}: use ws://host:port, 'random', 'zero', 'tiny:pi0', 'tiny:pi05', 'tiny:pi0_fast', "
-        "or --policy.config/--policy.dir"
+        "'organism:DIR', or --policy.config/--policy.dir"
     )
 
 
-def _in_process_policy(spec: PolicySpec, *, checkpoint: tuple[str, str] | None = None, tiny: str | None = None):
+def _in_process_policy(spec: PolicySpec, *, checkpoint: tuple[str, str] | None = None, tiny: str | None = None,
+                       organism: str | None = None):
     """The same feature-emitting (optionally monitored) policy the server wraps, in this process."""
     from openpi_hooks.serving import serve
 
@@ -134,6 +138,8 @@ def _in_process_policy(spec: PolicySpec, *, checkpoint: tuple[str, str] | None =
         if tiny not in ("pi0", "pi05", "pi0_fast"):
             raise ValueError(f"unknown tiny model {tiny!r}; expected tiny:pi0, tiny:pi05 or tiny:pi0_fast")
         which = serve.Tiny(model=tiny)
+    elif organism is not None:
+        which = serve.Organism(dir=Path(organism))
     else:
         which = serve.Checkpoint(config=checkpoint[0], dir=checkpoint[1])
     args = serve.Args(policy=which, features=spec.features, num_samples=spec.num_samples,

@@ -109,6 +109,10 @@ class Rollouts:
     features: tuple[str, ...] | None = None
     """aggregated features to record (default: the model's)"""
     policy_seed: int = 0
+    num_samples: int = 0
+    """extra action samples per call, kept as samples/actions (the sample-consistency baselines read them)"""
+    sample_temperature: float = 1.0
+    """π0-FAST decoding temperature of those samples"""
     detector: Path | None = None
     """a SAFE checkpoint (`safe-jax train`) to run live inside the policy's jitted step: every
     reply then carries its score, threshold and flag, which the store keeps as monitor/*"""
@@ -123,6 +127,23 @@ class Rollouts:
             checks.at_least(self.max_steps, 1, name="--max-steps")
         checks.seed(self.seed)
         checks.seed(self.policy_seed, name="--policy-seed")
+        checks.at_least(self.num_samples, 0, name="--num-samples")
+        if not self.sample_temperature >= 0:
+            raise ConfigError(f"--sample-temperature must be >= 0, got {self.sample_temperature}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Compact:
+    """Write the compact checkpoint of a trained organism: its trained parameters, the seed that rebuilds the
+    frozen ones, its norm stats, tokenizer and (π0-FAST) codec; a few MB, small enough to commit."""
+
+    checkpoint: Path
+    """the full checkpoint directory `organism train` wrote"""
+    out: Path
+    step: int | None = None
+    """which saved step (default the latest)"""
+    overwrite: bool = False
+    """replace an earlier compact checkpoint at --out (never a directory safe-jax did not write)"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -271,7 +292,8 @@ def run_rollouts(args: Rollouts) -> int:
     setup_logging(args.log)
     try:
         policy = _policy.load_feature_policy(args.policy, features=args.features, seed=args.policy_seed,
-                                             detector=args.detector)
+                                             detector=args.detector, num_samples=args.num_samples,
+                                             sample_temperature=args.sample_temperature)
     except SafeJaxError:  # TrainError (a bad --policy), CheckpointError (a bad --detector)
         raise
     except ValueError as e:  # openpi_hooks.models.features: a --features name the model cannot emit
@@ -293,6 +315,15 @@ def run_rollouts(args: Rollouts) -> int:
     return 0
 
 
+def run_compact(args: Compact) -> int:
+    from openpi_hooks.small_models import organism_checkpoint
+
+    out = organism_checkpoint.write_compact(args.checkpoint, args.out, step=args.step, overwrite=args.overwrite)
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    print(f"organism compact: {out} ({size / 1e6:.1f} MB)", file=sys.stderr)
+    return 0
+
+
 def _stage(run_stage, config):
     """``argv -> int``: parse one stage's options with tyro, then run it."""
 
@@ -307,6 +338,7 @@ expert_main = _stage(run_demos, Expert)
 demos_main = _stage(run_demos, Demos)
 rollouts_main = _stage(run_rollouts, Rollouts)
 summary_main = _stage(run_summary, Summary)
+compact_main = _stage(run_compact, Compact)
 
 # Stages as records, so `organism --help` and `summary` import nothing heavy (train's configs pull openpi).
 STAGES = {c.name: c for c in (
@@ -318,6 +350,10 @@ STAGES = {c.name: c for c in (
             "libero_runner.organism.train_cli:main"),
     Command("rollouts", "run the trained π0 under openpi's LIBERO protocol into a rollout store with features",
             "libero_runner.organism.cli:rollouts_main"),
+    Command("compact", "write a trained organism's compact checkpoint (a few MB: commit it, serve it)",
+            "libero_runner.organism.cli:compact_main"),
+    Command("pipeline", "the organism v3 chain: which stages are done (--status), run the next (--run next)",
+            "libero_runner.organism.pipeline:main"),
     Command("summary", "per-task success rates (or, --by-mode, episodes by suite variant × failure mode), as markdown",
             "libero_runner.organism.cli:summary_main"),
 )}

@@ -5,7 +5,7 @@ from safe_jax.commands import Command
 
 ORGANISM = Command(
     "organism",
-    "the model organism's stages: expert | demos | train | rollouts | summary (libero_runner.organism)",
+    "the model organism's stages: expert | demos | train | compact | rollouts | summary | pipeline",
     "libero_runner.organism.cli:run",
     requires=("openpi", "libero", "robosuite", "mujoco"),
     extra="openpi,libero",

@@ -14,9 +14,9 @@ from jaxtyping import Float, Int
 import numpy as np
 from openpi import transforms as _transforms
 
-from libero_runner.organism import model as _model_lib
 from libero_runner.organism.demos import DEMO_KIND
-from openpi_hooks.models.fast_codec import FASTCodec
+from openpi_hooks.small_models import organism_model as _model_lib
+from openpi_hooks.small_models.fast_codec import FASTCodec
 from safe_jax.rollouts.store import EPISODE_DIR, StoreError, read_episode, read_manifest
 from safe_jax.shared.errors import SafeJaxError
 

@@ -36,14 +36,13 @@ from tqdm import tqdm
 
 from libero_runner.organism import checkpoints as _ckpt
 from libero_runner.organism import dataset as _dataset
-from libero_runner.organism import model as _model_lib
 from openpi_hooks.models.jax_cache import persistent_cache_disabled
+from openpi_hooks.small_models import organism_model as _model_lib
+from openpi_hooks.small_models.organism_checkpoint import CONFIG_FILE, TOKENIZER_FILE
 from safe_jax.shared.errors import SafeJaxError
 
 log = logging.getLogger(__name__)
 
-CONFIG_FILE = "organism.json"
-TOKENIZER_FILE = "tokenizer.model"
 
 
 class TrainError(SafeJaxError, ValueError):
@@ -96,16 +95,6 @@ def to_observation(batch: dict):
     )
 
 
-def _is_embedding(path, _value) -> bool:
-    return "input_embedding" in (str(p) for p in path)
-
-
-def split_model(model, *, train_embedding: bool):
-    """(graphdef, frozen, trainable) states of ``model``."""
-    frozen = _is_embedding if not train_embedding else (lambda path, value: False)
-    return nnx.split(model, frozen, ...)
-
-
 # Measured here (jax 0.5.3, XLA:CPU): an executable *loaded from* JAX's persistent compilation
 # cache draws constant samples from ``jax.random.beta`` (its rejection-sampling while_loop runs
 # zero times), and ``Pi0.compute_loss`` draws its flow-matching times with it: every sample would
@@ -121,7 +110,7 @@ def compiled_train_step(spec: _model_lib.ModelSpec, optim: OptimConfig):
 
 
 def _graphdef(spec: _model_lib.ModelSpec, *, train_embedding: bool):
-    return split_model(_model_lib.abstract_model(spec), train_embedding=train_embedding)[0]
+    return _model_lib.split_model(_model_lib.abstract_model(spec), train_embedding=train_embedding)[0]
 
 
 @functools.lru_cache(maxsize=8)
@@ -159,30 +148,6 @@ def make_eval_loss(graphdef):
         return jnp.mean(model.compute_loss(rng, to_observation(batch), batch["actions"], train=False))
 
     return eval_loss
-
-
-def load_params(ckpt_dir: Path, step: int | None = None):
-    """(model spec, params as an ``nnx.State``, graphdef, norm stats, tokenizer path) of a trained organism."""
-    ckpt_dir = Path(ckpt_dir)
-    spec, cfg = read_config(ckpt_dir)
-    model = _model_lib.abstract_model(spec)
-    graphdef, state = nnx.split(model)
-    mngr = _ckpt.manager(ckpt_dir)
-    step = mngr.latest_step() if step is None else step
-    if step is None:
-        raise TrainError(f"{ckpt_dir} has no checkpoint yet")
-    params = _model.restore_params(ckpt_dir / "checkpoints" / str(step) / "params", restore_type=np.ndarray)
-    state.replace_by_pure_dict(jax.tree.map(jnp.asarray, params))
-    norm_stats = _model_lib.load_norm_stats(ckpt_dir / "assets" / cfg["suite"])
-    return spec, graphdef, state, norm_stats, ckpt_dir / "assets" / TOKENIZER_FILE, step
-
-
-def read_config(ckpt_dir: Path) -> tuple[_model_lib.ModelSpec, dict]:
-    path = Path(ckpt_dir) / CONFIG_FILE
-    if not path.exists():
-        raise TrainError(f"{ckpt_dir} is not an organism checkpoint (no {CONFIG_FILE})")
-    cfg = json.loads(path.read_text())
-    return _model_lib.ModelSpec(**cfg["model"]), cfg
 
 
 # ----------------------------------------------------------------------------- training
@@ -246,7 +211,7 @@ def train(
 
     model = _model_lib.make_model(spec, seed=optim.seed)
     n_params = _model_lib.param_count(model)
-    graphdef, frozen, params = split_model(model, train_embedding=optim.train_embedding)
+    graphdef, frozen, params = _model_lib.split_model(model, train_embedding=optim.train_embedding)
     n_trainable = _model_lib.param_count_state(params)
     graphdef, tx, step_fn = compiled_train_step(spec, optim)
     opt_state = tx.init(params)

@@ -1,6 +1,6 @@
 """``safe-jax organism train``: behaviour-clone the small π0 on the successful demos of the seen tasks.
 
-Its options are the library's own configs (:class:`~libero_runner.organism.model.ModelSpec`,
+Its options are the library's own configs (:class:`~openpi_hooks.small_models.organism_model.ModelSpec`,
 :class:`~libero_runner.organism.train.OptimConfig`) with their field names as flags, so a new
 field appears on the command line without a second copy. Its own module because those configs
 import openpi: the other stages and ``organism --help`` stay light.
@@ -21,9 +21,9 @@ import tyro
 
 from libero_runner.organism import train as _train
 from libero_runner.organism.cli import EXIT_INTERRUPTED, StopFlag, setup_logging, show_bar
-from libero_runner.organism.model import ModelSpec
 from libero_runner.organism.train import OptimConfig
 from libero_runner.sim import suites
+from openpi_hooks.small_models.organism_model import ModelSpec
 from safe_jax.shared import checks
 
 log = logging.getLogger("organism")

@@ -1,2 +1,2 @@
-"""openpi's samplers re-run with last-layer features (and K samples) returned from the same call; small
-real models."""
+"""openpi's samplers re-run with last-layer features (and K samples) returned from the same call, for any
+π0 / π0.5 / π0-FAST model."""

@@ -5,6 +5,7 @@ Mirrors openpi's ``scripts/serve_policy.py`` (same policy sub-commands and flags
     safe-jax serve policy:checkpoint --policy.config pi0_libero --policy.dir CKPT --detector DETECTOR_CKPT
     safe-jax serve --env LIBERO                          # openpi's default checkpoint for the env (pi05_libero)
     safe-jax serve policy:tiny --policy.model pi05        # random-weight tiny model (tests, demos)
+    safe-jax serve policy:organism --policy.dir organisms/pi0_fast   # a model organism trained here
     python -m openpi_hooks.serving.serve ...                      # the same without the safe-jax entry point
 
 Bad options (a port outside 0..65535, a host that does not resolve, an α outside (0, 1) or not
@@ -88,6 +89,19 @@ class Tiny:
     seed: int = 0
 
 
+@dataclasses.dataclass
+class Organism:
+    """A model organism trained on this project's LIBERO demos: a compact checkpoint (e.g. organisms/pi0) or the
+    full one `safe-jax organism train` wrote."""
+
+    dir: Path
+    seed: int = 0
+    """seed of the policy's sampling noise"""
+
+
+ORGANISM_EXAMPLE_PROMPT = "pick up the alphabet soup and place it in the basket"  # a task the organisms were taught
+
+
 # upstream serve_policy.py's defaults per environment (config name, checkpoint), as of 2026-06
 DEFAULT_CHECKPOINT = {
     EnvMode.ALOHA: ("pi05_aloha", "gs://openpi-assets/checkpoints/pi05_base"),
@@ -157,7 +171,7 @@ class Args:
     resample_rule: ResampleRule = DEFAULT_RULE
     """--on-flag resample's choice: 'only_if_flagged' (the plain chunk unless it would flag, then the lowest
     score), 'lowest_score', 'lowest_increment' (the same choice as lowest_score: one start state)"""
-    policy: Checkpoint | Default | Tiny = dataclasses.field(default_factory=Default)
+    policy: Checkpoint | Default | Tiny | Organism = dataclasses.field(default_factory=Default)
 
     def __post_init__(self):
         checks.port(self.port)
@@ -196,10 +210,15 @@ class Args:
 def create_base_policy(args: Args):
     """The openpi ``Policy`` (transforms included) that the monitored policy wraps."""
     if isinstance(args.policy, Tiny):
-        from openpi_hooks.models import tiny
+        from openpi_hooks.small_models import tiny
 
         return tiny.make_tiny_libero_policy(args.policy.model, seed=args.policy.seed,
                                             default_prompt=args.default_prompt)
+    if isinstance(args.policy, Organism):
+        from openpi_hooks.small_models import organism_checkpoint
+
+        return organism_checkpoint.load_policy(args.policy.dir, seed=args.policy.seed,
+                                               default_prompt=args.default_prompt)
     from openpi.policies import policy_config
     from openpi.training import config as openpi_config
 
@@ -228,9 +247,13 @@ def config_and_checkpoint(args: Args) -> tuple[str, str]:
 def example_observation(args: Args) -> dict | None:
     """An observation in the policy's input format for the self-check (openpi's make_*_example), or None."""
     if isinstance(args.policy, Tiny):
-        from openpi_hooks.models import tiny
+        from openpi_hooks.small_models import tiny
 
         return tiny.libero_example(prompt=args.default_prompt or "put the black bowl on the plate")
+    if isinstance(args.policy, Organism):
+        from openpi_hooks.small_models import tiny
+
+        return tiny.libero_example(prompt=args.default_prompt or ORGANISM_EXAMPLE_PROMPT)
     name = config_and_checkpoint(args)[0]
     from openpi.policies import aloha_policy, droid_policy, libero_policy
 

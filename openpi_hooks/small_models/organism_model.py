@@ -33,10 +33,10 @@ from openpi.models import pi0_fast as _pi0_fast
 from openpi.policies import libero_policy as _libero_policy
 from openpi.shared import normalize as _normalize
 
-from openpi_hooks.models.fast_codec import CODEC_FILE, FASTCodec
-from openpi_hooks.models.local_tokenizer import LocalFASTTokenizer, LocalPaligemmaTokenizer, sentencepiece_model
-from openpi_hooks.models.siglip_variant import SiglipVariantPi0
-from openpi_hooks.models.tiny import TinyPi0FAST, rerandomize_llm
+from openpi_hooks.small_models.fast_codec import CODEC_FILE, FASTCodec
+from openpi_hooks.small_models.local_tokenizer import LocalFASTTokenizer, LocalPaligemmaTokenizer, sentencepiece_model
+from openpi_hooks.small_models.siglip_variant import SiglipVariantPi0
+from openpi_hooks.small_models.tiny import TinyPi0FAST, rerandomize_llm
 
 ModelKind = Literal["pi0", "pi05", "pi0_fast"]
 _MODEL_TYPES = {"pi0": _model.ModelType.PI0, "pi05": _model.ModelType.PI05, "pi0_fast": _model.ModelType.PI0_FAST}
@@ -100,7 +100,7 @@ ORGANISM_DECODING_STEPS = 64  # "Action: ", a chunk's action tokens (about 20-30
 
 
 class OrganismPi0FAST(TinyPi0FAST):
-    """:class:`~openpi_hooks.models.tiny.TinyPi0FAST` decoding :data:`ORGANISM_DECODING_STEPS` tokens by default
+    """:class:`~openpi_hooks.small_models.tiny.TinyPi0FAST` decoding :data:`ORGANISM_DECODING_STEPS` tokens by default
     (a signature default: openpi's ``Policy`` traces keyword arguments, the feature hooks read it)."""
 
     def sample_actions(
@@ -118,6 +118,17 @@ def make_model(spec: ModelSpec, seed: int = 0):
     model = OrganismPi0FAST(spec.fast_config(), rngs, variant=spec.siglip_variant)
     rerandomize_llm(model, jax.random.fold_in(jax.random.key(seed), 1))
     return model
+
+
+def _is_embedding(path, _value) -> bool:
+    return "input_embedding" in (str(p) for p in path)
+
+
+def split_model(model, *, train_embedding: bool):
+    """(graphdef, frozen, trainable) states of ``model``: training leaves PaliGemma's token embedding
+    as initialised unless ``train_embedding``, so a checkpoint can rebuild it from the init seed."""
+    frozen = _is_embedding if not train_embedding else (lambda path, value: False)
+    return nnx.split(model, frozen, ...)
 
 
 def abstract_model(spec: ModelSpec):

@@ -5,9 +5,9 @@
 ``siglip`` module that a model file sees for a shim that replaces the keyword, *only while* the
 model constructs itself; the built linen module keeps the decoded fields of ``variant``.
 
-Two users, which is why this lives here and not in either of them: :mod:`openpi_hooks.models.tiny`
+Two users, which is why this lives here and not in either of them: :mod:`openpi_hooks.small_models.tiny`
 (random-weight models for tests, benchmarks and ``policy:tiny``) and the model organism
-(``libero_runner.organism.model``, which trains one).
+(``openpi_hooks.small_models.organism_model``, which trains one).
 """
 
 from __future__ import annotations

@@ -7,14 +7,14 @@ vocabulary filled to exactly ``vocab_size`` by ``<unusedN>`` symbols (ids 4 and 
 pieces follow them at the top).
 
 :class:`LocalFASTTokenizer` is openpi's FAST tokenizer over such a model and a locally fitted
-:class:`~openpi_hooks.models.fast_codec.FASTCodec`. openpi maps action token ``t`` to the
+:class:`~openpi_hooks.small_models.fast_codec.FASTCodec`. openpi maps action token ``t`` to the
 PaliGemma id ``vocab - 1 - skip - t``; here ``skip`` is the number of learned pieces above the
 ``<unusedN>`` block, so every action token lands on an atomic ``<unusedN>`` symbol. Its prompts
 need the model trained with ``keep_whitespace=True``: like PaliGemma's own model (no dummy
 prefix, whitespace kept as written), so that "Action: " followed by action tokens decodes and
 re-encodes to the same ids, which openpi's ``extract_actions`` relies on.
 
-Two users: :mod:`openpi_hooks.models.tiny` (tests, ``policy:tiny``) and the model organism, which copies
+Two users: :mod:`openpi_hooks.small_models.tiny` (tests, ``policy:tiny``) and the model organism, which copies
 the model file into its checkpoint (so a trained organism does not depend on this cache).
 """
 
@@ -31,7 +31,7 @@ import numpy as np
 from openpi.models import tokenizer as _tokenizer
 import sentencepiece
 
-from openpi_hooks.models.fast_codec import FASTCodec, FASTCodecError
+from openpi_hooks.small_models.fast_codec import FASTCodec, FASTCodecError
 
 DEFAULT_VOCAB_SIZE = 1024
 
@@ -126,7 +126,7 @@ _UNUSED = re.compile(r"<unused\d+>")
 class LocalFASTTokenizer(_tokenizer.FASTTokenizer):
     """openpi's FAST tokenizer over a local sentencepiece model (default: the ``keep_whitespace``
     :func:`sentencepiece_model`) and a fitted :class:`FASTCodec`; raises
-    :class:`~openpi_hooks.models.fast_codec.FASTCodecError` when the codec has more tokens than the
+    :class:`~openpi_hooks.small_models.fast_codec.FASTCodecError` when the codec has more tokens than the
     model's ``<unusedN>`` block."""
 
     def __init__(self, max_len: int, *, codec: FASTCodec, model_path: str | os.PathLike | None = None):

@@ -3,7 +3,7 @@
 
 Usage::
 
-    from openpi_hooks.models import tiny
+    from openpi_hooks.small_models import tiny
     model, cfg = tiny.make_tiny_pi0(seed=0)           # openpi.models.pi0.Pi0 (SigLIP mu/32, dummy Gemma)
     model, cfg = tiny.make_tiny_pi05(seed=0)          # the same class with pi05=True (adaRMS expert, no state token)
     model, cfg = tiny.make_tiny_pi0_fast(seed=0)      # openpi.models.pi0_fast.Pi0FAST (w64 d2 Gemma)
@@ -12,7 +12,7 @@ Usage::
     example = tiny.libero_example()                   # one LIBERO-style client observation dict
 
 The pieces the model organism shares with these (π0 with a small SigLIP, the local PaliGemma
-tokenizer) live in :mod:`openpi_hooks.models.siglip_variant` and :mod:`openpi_hooks.models.local_tokenizer`.
+tokenizer) live in :mod:`openpi_hooks.small_models.siglip_variant` and :mod:`openpi_hooks.small_models.local_tokenizer`.
 π0-FAST reads ``gemma_fast.get_config`` at construction, so a tiny config is substituted for that
 call; its weights initialise to zeros (greedy decoding then emits token 0 forever), so
 :func:`make_tiny_pi0_fast` re-randomises them. The FAST action codec (which downloads its model)
@@ -42,14 +42,14 @@ from openpi.policies import libero_policy as _libero_policy
 from openpi.policies import policy as _policy
 
 from openpi_hooks.models.jax_cache import persistent_cache_disabled  # noqa: F401  (re-exported for tests/benchmarks)
-from openpi_hooks.models.local_tokenizer import DEFAULT_VOCAB_SIZE as TINY_VOCAB_SIZE
-from openpi_hooks.models.local_tokenizer import (
+from openpi_hooks.small_models.local_tokenizer import DEFAULT_VOCAB_SIZE as TINY_VOCAB_SIZE
+from openpi_hooks.small_models.local_tokenizer import (
     LocalPaligemmaTokenizer,
     load_sentencepiece,
     sentencepiece_model,
 )
-from openpi_hooks.models.siglip_variant import DEFAULT_VARIANT as TINY_SIGLIP_VARIANT
-from openpi_hooks.models.siglip_variant import PATCH_LOCK, SiglipVariantPi0, siglip_variant, swap_attr
+from openpi_hooks.small_models.siglip_variant import DEFAULT_VARIANT as TINY_SIGLIP_VARIANT
+from openpi_hooks.small_models.siglip_variant import PATCH_LOCK, SiglipVariantPi0, siglip_variant, swap_attr
 
 TINY_DECODING_STEPS = 16
 

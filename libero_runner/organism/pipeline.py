@@ -1,0 +1,342 @@
+"""``safe-jax organism pipeline``: the organism v3 as a list of stages that outlives any one machine.
+
+Each stage is a list of ``safe-jax`` commands that already exist (``organism demos | train | compact |
+rollouts``, ``merge``, ``evaluate``) with the paths it reads and the paths it makes. Large
+intermediates (the demos, full BC checkpoints, raw rollouts) go to a cache folder outside the work
+tree (``--cache``, default ``$SAFE_JAX_CACHE/organism`` or ``~/.cache/safe-jax/organism``); small
+products go to ``--products`` (default ``organisms/``, committed with the repository, not shipped in
+the wheel). A stage is done when its record ``PRODUCTS/stages/<stage>.json`` exists and every
+product it lists is present with the sha256 recorded there; the record also keeps each run's wall
+time and load, so a stage that spans several stretches of work says what each cost.
+
+Every command resumes (demos and rollouts per episode, training from its last checkpoint), so a
+stopped stage is rerun, not restarted. A lock in the cache keeps to one running stage at a time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+import contextlib
+import dataclasses
+import hashlib
+import json
+import os
+from pathlib import Path
+import subprocess
+import sys
+import threading
+import time
+
+from safe_jax.evaluation import presets
+from safe_jax.shared import atomic, output_lock
+from safe_jax.shared.errors import ConfigError, SafeJaxError
+
+KINDS = ("pi0", "pi05", "pi0_fast")
+SEEN, UNSEEN = "0-6", "7-9"
+# The base suite and the LIBERO-PRO variants the v2 organism was measured on: (suite, tasks, episodes).
+SUITES = (("libero_object", "0-9", "20-39"), ("libero_object_swap", "0-9", "0-3"),
+          ("libero_object_temp_x0.3", "0-9", "0-3"), ("libero_object_lan", "0-9", "0-3"),
+          ("libero_object_with_mug", "0-9", "0-3"))
+NUM_SAMPLES = 10  # K action samples per call, for the sample-consistency rows
+# Per kind: the training options beyond the π0 default, and the features its rollouts record (the paper's
+# preset search space; π0.5 has no preset, so it gets π0's aggregations of its own source).
+TRAIN_ARGS = {"pi0": (), "pi05": ("--kind", "pi05"),
+              "pi0_fast": ("--kind", "pi0_fast", "--action-dim", "7", "--max-token-len", "128")}
+_PI0_AGGS = (*(f.split(":", 1)[1] for f in presets.get("pi0-libero").features()), "hori=mean,diff=last")
+FEATURES = {"pi0": tuple(f"pi0/pre_velocity:{a}" for a in _PI0_AGGS),
+            "pi05": tuple(f"pi05/pre_velocity:{a}" for a in _PI0_AGGS),
+            "pi0_fast": presets.get("pi0fast-libero").features()}
+# What earlier runs of the same commands cost on this project's 2-core CPU (docs/organism.md), shown until a
+# stage's own record has a measured figure.
+ESTIMATE_MIN = {"demos": 30, "bc": 45, "rollouts:libero_object": 50, "rollouts": 12, "stores": 1, "evaluate": 40}
+
+
+class PipelineError(SafeJaxError, RuntimeError):
+    """A stage cannot run (a need not done, a command failed, another stage running); the message says which."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    name: str
+    commands: tuple[tuple[str, ...], ...]
+    """``safe-jax`` argv lists, run in order"""
+    inputs: tuple[Path, ...]
+    """what it reads: another stage's cache or products"""
+    cache: tuple[Path, ...] = ()
+    """what it makes in the cache (read by later stages, not committed)"""
+    products: tuple[Path, ...] = ()
+    """what it makes under --products (committed)"""
+
+    @property
+    def estimate_min(self) -> float:
+        parts = self.name.split(":")
+        return ESTIMATE_MIN.get(f"{parts[0]}:{parts[-1]}", ESTIMATE_MIN[parts[0]])
+
+
+# The feature each model's detectors are evaluated on: the paper's best aggregation for it.
+DETECTOR_FEATURE = {"pi0": "pi0/pre_velocity:hori=first,diff=last", "pi05": "pi05/pre_velocity:hori=first,diff=last",
+                    "pi0_fast": "pi0fast/pre_logits:token=last"}
+
+
+def stages(cache: Path, products: Path) -> list[Stage]:
+    """The v3 chain: demos -> bc:KIND -> rollouts:KIND:SUITE -> stores:KIND -> evaluate:KIND."""
+    demos = cache / "demos"
+    logs = products / "logs"
+    out = [Stage("demos", (
+        ("organism", "demos", "--out", str(demos), "--tasks", SEEN, "--episodes", "0-19", "--noise-std", "0.1",
+         "--log", str(cache / "logs" / "demos.log")),
+        ("organism", "summary", "--stores", str(demos), "--seen", SEEN, "--out", str(products / "demos.md"))),
+        inputs=(), cache=(demos,), products=(products / "demos.md",))]
+    for kind in KINDS:
+        full, compact, stores = cache / "bc" / kind, products / kind, products / "stores" / kind
+        out.append(Stage(f"bc:{kind}", (
+            ("organism", "train", "--demos", str(demos), "--out", str(full), "--tasks", SEEN, "--num-steps", "6000",
+             *TRAIN_ARGS[kind], "--log", str(logs / f"bc_{kind}.log")),
+            ("organism", "compact", "--checkpoint", str(full), "--out", str(compact), "--overwrite")),
+            inputs=(demos,), cache=(full,), products=(compact, logs / f"bc_{kind}.log")))
+        for suite, tasks, episodes in SUITES:
+            out.append(Stage(f"rollouts:{kind}:{suite}", (
+                ("organism", "rollouts", "--policy", str(compact), "--out", str(cache / "rollouts" / kind / suite),
+                 "--suite", suite, "--tasks", tasks, "--episodes", episodes, "--num-samples", str(NUM_SAMPLES),
+                 "--quiet", "--features", *FEATURES[kind], "--log", str(logs / f"rollouts_{kind}_{suite}.log")),),
+                inputs=(compact,), cache=(cache / "rollouts" / kind / suite,),
+                products=(logs / f"rollouts_{kind}_{suite}.log",)))
+        shards = [cache / "rollouts" / kind / suite for suite, _, _ in SUITES]
+        out.append(Stage(f"stores:{kind}", tuple(("merge", str(s), "--out", str(stores / s.name)) for s in shards),
+                         inputs=tuple(shards), products=(stores,)))
+        base, *shifted = (stores / suite for suite, _, _ in SUITES)
+        out.append(Stage(f"evaluate:{kind}", (
+            ("evaluate", "--store", str(base), "--feature", DETECTOR_FEATURE[kind], "--methods", "all",
+             "--shift-stores", *map(str, shifted), "--out", str(products / "eval" / kind)),),
+            inputs=(stores,), products=(products / "eval" / kind,)))
+    return out
+
+
+def producer(path: Path, all_stages: Sequence[Stage]) -> Stage | None:
+    return next((s for s in all_stages if path in (*s.cache, *s.products)), None)
+
+
+# ----------------------------------------------------------------------------- records
+
+
+def digest(path: Path) -> str:
+    """sha256 over a file, or over a directory's files (relative path and content, sorted; lock and temp
+    files aside), so a product that changed reads as not done."""
+    h = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for f in files:
+        if f.name.endswith((".lock", ".tmp")) or any(part.startswith(".") for part in f.relative_to(path.parent).parts):
+            continue
+        h.update(str(f.relative_to(path.parent) if path.is_dir() else f.name).encode() + b"\0")
+        with f.open("rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def record_path(products: Path, stage: Stage) -> Path:
+    return products / "stages" / f"{stage.name.replace(':', '_')}.json"
+
+
+def read_record(products: Path, stage: Stage) -> dict | None:
+    path = record_path(products, stage)
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+@dataclasses.dataclass(frozen=True)
+class StageState:
+    stage: Stage
+    state: str
+    """'done', 'done, cache gone' (its committed products hold; a later stage that needs the cache reruns
+    it), 'stale' (a product differs from its record), 'started' (outputs exist, no record), 'pending'"""
+    record: dict | None
+
+    @property
+    def wall_s(self) -> float | None:
+        runs = (self.record or {}).get("runs", [])
+        return sum(r["wall_s"] for r in runs) if runs else None
+
+
+def state_of(stage: Stage, products: Path, *, check_digests: bool = True) -> StageState:
+    rec = read_record(products, stage)
+    if rec is None:
+        started = any(p.exists() for p in (*stage.cache, *stage.products))
+        return StageState(stage, "started" if started else "pending", None)
+    recorded = rec.get("products", {})
+    for p in stage.products:
+        if not p.exists() or (check_digests and recorded.get(str(p)) != digest(p)):
+            return StageState(stage, "stale", rec)
+    return StageState(stage, "done" if all(p.exists() for p in stage.cache) else "done, cache gone", rec)
+
+
+# ----------------------------------------------------------------------------- running
+
+
+class _LoadSampler:
+    """The 1-minute load average, sampled every ``every_s`` while a stage runs."""
+
+    def __init__(self, every_s: float = 30.0):
+        self.samples = [os.getloadavg()[0]]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(every_s,), daemon=True)
+
+    def _run(self, every_s):
+        while not self._stop.wait(every_s):
+            self.samples.append(os.getloadavg()[0])
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self.samples.append(os.getloadavg()[0])
+
+
+def _safe_jax(argv: Sequence[str]) -> list[str]:
+    return [sys.executable, "-m", "safe_jax.commands.main", *argv]
+
+
+def run_stage(stage: Stage, products: Path, *, all_stages: Sequence[Stage], log=print) -> dict:
+    """Run ``stage``'s commands (each resumes), then record its products' digests and this run's cost."""
+    missing = [p for p in stage.inputs if not p.exists()]
+    if missing:
+        makers = sorted({m.name for p in missing if (m := producer(p, all_stages)) is not None})
+        raise PipelineError(f"{stage.name} needs {', '.join(map(str, missing))}, which this machine does not have: "
+                            f"run `--run {' '.join(makers)}` first")
+    rec = read_record(products, stage) or {"stage": stage.name, "runs": []}
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    t0 = time.perf_counter()
+    rc = 0
+    with _LoadSampler() as load:
+        for argv in stage.commands:
+            log(f"[{stage.name}] safe-jax {' '.join(argv)}")
+            rc = subprocess.run(_safe_jax(argv), check=False).returncode
+            if rc != 0:
+                break
+    run = {"started": started, "wall_s": round(time.perf_counter() - t0, 1), "rc": rc,
+           "load_1m": {"start": round(load.samples[0], 2), "mean": round(sum(load.samples) / len(load.samples), 2),
+                       "max": round(max(load.samples), 2), "end": round(load.samples[-1], 2)},
+           "cpus": os.cpu_count(), "host": os.uname().nodename}
+    rec["runs"].append(run)
+    if rc == 0:
+        rec["commands"] = [["safe-jax", *argv] for argv in stage.commands]
+        rec["products"] = {str(p): digest(p) for p in stage.products}
+        rec["cache"] = [str(p) for p in stage.cache]
+    path = record_path(products, stage)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic.write_text(path, json.dumps(rec, indent=1) + "\n")
+    if rc != 0:
+        raise PipelineError(f"{stage.name}: `safe-jax {' '.join(argv)}` exited {rc}; rerun the stage to resume "
+                            f"(its runs so far: {path})")
+    return rec
+
+
+@contextlib.contextmanager
+def one_stage_at_a_time(cache: Path):
+    cache.mkdir(parents=True, exist_ok=True)
+    try:
+        with output_lock.holding(cache / "pipeline"):
+            yield
+    except SafeJaxError as e:
+        raise PipelineError(f"another pipeline stage is running on {cache} ({e})") from None
+
+
+def next_pending(states: Sequence[StageState]) -> Stage | None:
+    """The first stage not done whose inputs exist, or the done stage whose lost cache it needs first."""
+    all_stages = [s.stage for s in states]
+    by_name = {s.stage.name: s for s in states}
+    for s in states:
+        if s.state.startswith("done"):
+            continue
+        missing = [p for p in s.stage.inputs if not p.exists()]
+        if not missing:
+            return s.stage
+        makers = [producer(p, all_stages) for p in missing]
+        if all(m is not None and by_name[m.name].state == "done, cache gone" for m in makers):
+            return makers[0]
+    return None
+
+
+def status_markdown(states: Sequence[StageState]) -> str:
+    lines = ["| stage | state | wall | load (1-min mean / max) | products |", "|---|---|---|---|---|"]
+    for s in states:
+        runs = (s.record or {}).get("runs", [])
+        wall = f"{s.wall_s / 60:.1f} min ({len(runs)} run{'s' * (len(runs) != 1)})" if runs else "–"
+        load = (f"{sum(r['load_1m']['mean'] for r in runs) / len(runs):.2f} / "
+                f"{max(r['load_1m']['max'] for r in runs):.2f}") if runs else "–"
+        made = ", ".join(str(p) for p in s.stage.products) or "–"
+        lines.append(f"| {s.stage.name} | {s.state} | {wall} | {load} | {made} |")
+    nxt = next_pending(states)
+    if nxt is None:
+        lines.append("\nevery stage is done" if all(s.state == "done" for s in states) else "")
+    else:
+        measured = [s for s in states if s.stage.name.split(":")[0] == nxt.name.split(":")[0] and s.wall_s]
+        cost = (f"{measured[0].wall_s / 60:.0f} min, as {measured[0].stage.name} measured" if measured
+                else f"about {nxt.estimate_min:.0f} min (earlier runs of the same commands)")
+        lines.append(f"\nnext: {nxt.name} ({cost}):")
+        lines += [f"  safe-jax {' '.join(argv)}" for argv in nxt.commands]
+    return "\n".join(lines)
+
+
+def resolve(names: Sequence[str], all_stages: Sequence[Stage]) -> list[Stage]:
+    by_name = {s.name: s for s in all_stages}
+    unknown = [n for n in names if n not in by_name and n not in ("next", "all")]
+    if unknown:
+        raise ConfigError(f"unknown stage(s) {', '.join(unknown)}; the stages: {', '.join(by_name)}")
+    return [by_name[n] for n in names if n in by_name]
+
+
+# ----------------------------------------------------------------------------- command
+
+
+@dataclasses.dataclass(frozen=True)
+class Pipeline:
+    """The organism v3 chain: print which stages are done (the default), or run stages."""
+
+    run: tuple[str, ...] = ()
+    """stages to run in order: names from the status table, 'next' (the next pending one) or 'all'"""
+    cache: Path = dataclasses.field(default_factory=lambda: default_cache())
+    """large intermediates (demos, full checkpoints, raw rollouts): kept outside the work tree"""
+    products: Path = Path("organisms")
+    """small products and the stage records, committed with the repository"""
+    status: bool = False
+    """print the status table (also after --run)"""
+
+
+def default_cache() -> Path:
+    return Path(os.environ.get("SAFE_JAX_CACHE") or Path.home() / ".cache" / "safe-jax") / "organism"
+
+
+def _states(args: Pipeline) -> list[StageState]:
+    return [state_of(s, args.products) for s in stages(args.cache, args.products)]
+
+
+def run_named(args: Pipeline) -> None:
+    """``--run``: each named stage, or the next pending one ('next'), or every pending one in order ('all')."""
+    all_stages = stages(args.cache, args.products)
+    named = {s.name: s for s in resolve(args.run, all_stages)}
+    ran: set[str] = set()
+    with one_stage_at_a_time(args.cache):
+        for name in args.run:
+            if name not in ("next", "all"):
+                run_stage(named[name], args.products, all_stages=all_stages)
+                continue
+            while (stage := next_pending(_states(args))) is not None:
+                if stage.name in ran:  # it ran and is still not done: its record says why
+                    raise PipelineError(f"{stage.name} ran but is not done; see {record_path(args.products, stage)}")
+                ran.add(stage.name)
+                run_stage(stage, args.products, all_stages=all_stages)
+                if name == "next":
+                    break
+
+
+def main(argv: Sequence[str]) -> int:
+    import tyro
+
+    args = tyro.cli(Pipeline, args=list(argv), prog="safe-jax organism pipeline")
+    if args.run:
+        run_named(args)
+    if args.status or not args.run:
+        print(status_markdown(_states(args)))
+    return 0

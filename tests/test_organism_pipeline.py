@@ -1,0 +1,147 @@
+"""The organism v3 stage runner: a stage is done when its committed products match their recorded digests; a
+stage whose inputs are missing is refused naming the stage that makes them; a machine that lost its cache
+reruns the producer of what the next stage needs; each run's wall time and load are kept; and every command
+of the real chain parses with the options of the command it names (a mistyped flag fails here, not hours
+into a stretch of work)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+import shutil
+
+import numpy as np
+import pytest
+import tyro
+
+from libero_runner.organism import pipeline as P
+from safe_jax.rollouts.store import RolloutWriter, read_manifest
+
+
+def _tiny_store(root: Path) -> Path:
+    w = RolloutWriter(root)
+    for ep in range(2):
+        w.write_episode({"task_id": 0, "task_name": "t0", "episode_index": ep, "init_state_index": ep, "seed": 7,
+                         "success": bool(ep), "instruction": "t"},
+                        {"env_step": np.arange(3, dtype=np.int32), "actions": np.zeros((3, 2, 7), np.float32)})
+    return root
+
+
+def _chain(tmp_path: Path):
+    """source -> (merge) cache/copy -> (merge) products/final: the runner's rules on a cheap core command."""
+    src, cache, products = _tiny_store(tmp_path / "src"), tmp_path / "cache", tmp_path / "organisms"
+    first = P.Stage("first", (("merge", str(src), "--out", str(cache / "copy")),), inputs=(src,),
+                    cache=(cache / "copy",))
+    second = P.Stage("second", (("merge", str(cache / "copy"), "--out", str(products / "final")),),
+                     inputs=(cache / "copy",), products=(products / "final",))
+    return [first, second], cache, products
+
+
+def _states(chain, products):
+    return [P.state_of(s, products) for s in chain]
+
+
+def test_stages_run_in_order_record_their_cost_and_are_done_by_digest(tmp_path):
+    chain, cache, products = _chain(tmp_path)
+    first, second = chain
+    assert [s.state for s in _states(chain, products)] == ["pending", "pending"]
+    assert P.next_pending(_states(chain, products)) is first
+
+    with pytest.raises(P.PipelineError, match=r"run `--run first` first"):
+        P.run_stage(second, products, all_stages=chain, log=lambda _: None)
+
+    rec = P.run_stage(first, products, all_stages=chain, log=lambda _: None)
+    (run,) = rec["runs"]
+    assert run["rc"] == 0 and run["wall_s"] > 0 and {"start", "mean", "max", "end"} <= set(run["load_1m"])
+    assert [s.state for s in _states(chain, products)] == ["done", "pending"]
+    assert P.next_pending(_states(chain, products)) is second
+    P.run_stage(second, products, all_stages=chain, log=lambda _: None)
+    assert [s.state for s in _states(chain, products)] == ["done", "done"]
+    assert P.next_pending(_states(chain, products)) is None
+    assert len(read_manifest(products / "final")) == 2
+    table = P.status_markdown(_states(chain, products))
+    assert "| second | done |" in table and "every stage is done" in table
+
+    # a committed product that changed is not done
+    rec_path = P.record_path(products, second)
+    saved = json.loads(rec_path.read_text())
+    saved["products"][str(products / "final")] = "0" * 64
+    rec_path.write_text(json.dumps(saved))
+    assert P.state_of(second, products).state == "stale"
+
+
+def test_a_new_machine_reruns_the_producer_of_a_lost_cache(tmp_path):
+    chain, cache, products = _chain(tmp_path)
+    first, second = chain
+    P.run_stage(first, products, all_stages=chain, log=lambda _: None)
+    shutil.rmtree(cache)  # the machine was replaced: only the repository (the records) came back
+    states = _states(chain, products)
+    assert [s.state for s in states] == ["done, cache gone", "pending"]
+    assert P.next_pending(states) is first  # second needs first's cache: first runs again, resuming
+    with pytest.raises(P.PipelineError, match=r"this machine does not have: run `--run first` first"):
+        P.run_stage(second, products, all_stages=chain, log=lambda _: None)
+    rec = P.run_stage(first, products, all_stages=chain, log=lambda _: None)
+    assert len(rec["runs"]) == 2  # both stretches' costs are kept
+
+
+def test_a_failed_command_is_one_error_and_leaves_the_stage_not_done(tmp_path):
+    products = tmp_path / "organisms"
+    bad = P.Stage("bad", (("merge", str(tmp_path / "absent"), "--out", str(tmp_path / "x")),), inputs=(),
+                  products=(tmp_path / "x",))
+    with pytest.raises(P.PipelineError, match=r"exited 1; rerun the stage to resume"):
+        P.run_stage(bad, products, all_stages=[bad], log=lambda _: None)
+    rec = P.read_record(products, bad)
+    assert rec["runs"][0]["rc"] == 1 and "products" not in rec
+    assert P.state_of(bad, products).state != "done"
+
+
+def test_one_stage_runs_at_a_time(tmp_path):
+    import subprocess
+    import sys
+
+    from safe_jax.shared import output_lock
+
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:  # another live process holds the cache's pipeline lock
+        output_lock.lock_path(tmp_path / "pipeline").write_text(f"{holder.pid}\n")
+        with pytest.raises(P.PipelineError, match="another pipeline stage"), P.one_stage_at_a_time(tmp_path):
+            pass
+    finally:
+        holder.kill()
+
+
+def _config_of(argv: tuple[str, ...]):
+    if argv[0] == "organism":
+        from libero_runner.organism import cli
+
+        if argv[1] == "train":
+            from libero_runner.organism.train_cli import Train
+
+            return Train, argv[2:]
+        return {"demos": cli.Demos, "summary": cli.Summary, "compact": cli.Compact,
+                "rollouts": cli.Rollouts}[argv[1]], argv[2:]
+    from safe_jax.commands.evaluate import Evaluate
+    from safe_jax.commands.merge import Merge
+
+    return {"merge": Merge, "evaluate": Evaluate}[argv[0]], argv[1:]
+
+
+@pytest.mark.openpi
+def test_every_command_of_the_real_chain_parses(tmp_path):
+    pytest.importorskip("openpi")
+    chain = P.stages(tmp_path / "cache", tmp_path / "organisms")
+    names = [s.name for s in chain]
+    assert names[:4] == ["demos", "bc:pi0", "rollouts:pi0:libero_object", "rollouts:pi0:libero_object_swap"]
+    assert {f"bc:{k}" for k in P.KINDS} | {f"evaluate:{k}" for k in P.KINDS} <= set(names)
+    for stage in chain:
+        for argv in stage.commands:
+            config, args = _config_of(argv)
+            parsed = tyro.cli(config, args=list(args))
+            if argv[:2] == ("organism", "rollouts"):
+                assert parsed.num_samples == P.NUM_SAMPLES and parsed.features
+    fast = next(s for s in chain if s.name == "bc:pi0_fast")
+    train = tyro.cli(_config_of(fast.commands[0])[0], args=list(fast.commands[0][2:]))
+    assert train.model.kind == "pi0_fast" and train.model.action_dim == 7
+    # the next stage of a fresh chain is the demos, with its command shown
+    states = [P.state_of(s, tmp_path / "organisms") for s in chain]
+    assert "next: demos" in P.status_markdown(states) and "safe-jax organism demos" in P.status_markdown(states)
