@@ -2,6 +2,7 @@
 (flag at ≥, T-det over the longest rollout without +1, flags before T_task only) do what they say."""
 
 from fractions import Fraction
+import functools
 import math
 
 import jax
@@ -87,6 +88,22 @@ def test_task_horizon_counts_only_flags_before_t_task():
     assert _one(scores, lengths, labels, band, after_end="task_horizon", horizon=horizon)["tpr"] == 0.5
     with pytest.raises(ValueError, match="T_task"):
         _one(scores, lengths, labels, band, after_end="task_horizon")
+
+
+def test_t_det_by_earliest_stop_is_relative_to_each_rollouts_t_task():
+    # failures of lengths 10 and 8, T_task 6 (their task's shortest rollout): the first is flagged at call 2,
+    # the second only at call 7, after T_task, so it counts as a miss (1); a success of length 6, never flagged
+    scores = np.zeros((3, 10), np.float32)
+    scores[0, 2] = scores[1, 7] = 9.0
+    lengths, labels, band, horizon = [10, 8, 6], [1, 1, 0], [5.0] * 10, jnp.asarray([6, 6, 6])
+    by_stop = functools.partial(_one, scores, lengths, labels, band, after_end="task_horizon", horizon=horizon)
+    # the authors' functional_cp_rates, "by earliest stop": first / T_task (0-based), a miss 1
+    assert by_stop(t_det_norm="longest")["t_det"] == pytest.approx((2 / 6 + 1) / 2)
+    assert by_stop()["t_det"] == pytest.approx((3 / 6 + 1) / 2)  # ours: (first + 1) / T_task
+    assert by_stop()["tpr"] == 0.5
+    # without the T_task rule both are flagged, relative to the longest rollout (10) or their own length
+    assert _one(scores, lengths, labels, band, t_det_norm="longest")["t_det"] == pytest.approx((2 / 10 + 7 / 10) / 2)
+    assert _one(scores, lengths, labels, band)["t_det"] == pytest.approx((3 / 10 + 8 / 8) / 2)
 
 
 def test_the_options_object_carries_the_flag_rule_and_t_task_to_every_cp_rate():

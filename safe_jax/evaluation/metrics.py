@@ -14,7 +14,9 @@
   the authors' "by final end" rule (``"hold_last"``) keeps testing the rollout's last score
   against the band up to the longest rollout, so a success whose last score sits under a band
   that later falls becomes a false positive. Their "by earliest stop" rule (``"task_horizon"``)
-  counts only flags before T_task, the task's shortest rollout, where the AUC is read too.
+  counts only flags before T_task, the task's shortest rollout, where the AUC is read too, and
+  T-det is then relative to each rollout's T_task (0-based over T_task with ``"longest"``, as the
+  authors' code computes it; a miss counts 1).
 """
 
 from __future__ import annotations
@@ -126,10 +128,15 @@ def _cp_one(scores, mask, lengths, labels, band, valid, horizon, *, strict, t_de
     tn = (~flagged & neg).sum()
     tpr = tp / jnp.maximum(pos.sum(), 1)
     tnr = tn / jnp.maximum(neg.sum(), 1)
-    if t_det_norm == "longest":  # the authors': 0-based first flag over the longest rollout
-        rel_first = first / jnp.max(jnp.where(valid, lengths, 1))
+    # The span a first flag is relative to: the rollout's own length, or the longest rollout's; under
+    # "by earliest stop" every rollout is tested up to its T_task only, and that is the span (the authors' code).
+    if after_end == "task_horizon":
+        span = jnp.maximum(horizon, 1)
+    elif t_det_norm == "longest":
+        span = jnp.max(jnp.where(valid, lengths, 1))
     else:
-        rel_first = (first + 1) / jnp.maximum(lengths, 1)
+        span = jnp.maximum(lengths, 1)
+    rel_first = first / span if t_det_norm == "longest" else (first + 1) / span  # "longest": 0-based, no +1
     rel = jnp.where(flagged, jnp.minimum(rel_first, 1.0), 1.0)
     t_det = jnp.where(pos, rel, 0.0).sum() / jnp.maximum(pos.sum(), 1)
     return {"tpr": tpr, "tnr": tnr, "fpr": 1.0 - tnr, "bal_acc": 0.5 * (tpr + tnr), "t_det": t_det}
