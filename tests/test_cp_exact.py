@@ -76,7 +76,7 @@ def _one(scores, lengths, labels, band, **kw):
 def test_flag_at_or_above_counts_a_score_equal_to_the_band():
     scores, lengths, labels, band = [[0.0, 1.0, 0.0]], [3], [1], [1.0, 1.0, 1.0]
     assert _one(scores, lengths, labels, band)["tpr"] == 0.0
-    assert _one(scores, lengths, labels, band, strict=False)["tpr"] == 1.0
+    assert _one(scores, lengths, labels, band, rule="at_or_above")["tpr"] == 1.0
 
 
 def test_task_horizon_counts_only_flags_before_t_task():
@@ -121,6 +121,6 @@ def test_the_options_object_carries_the_flag_rule_and_t_task_to_every_cp_rate():
     assert rates(flag_rule="at_or_above") == 1.0  # the 1.0 equals it
     assert rates(flag_rule="at_or_above", after_end="task_horizon") == 0.5  # the 9.0 comes after T_task
     opts = ProtocolConfig(flag_rule="at_or_above", after_end="task_horizon").measure_options()
-    assert (opts.flag_rule, opts.after_end, opts.strict) == ("at_or_above", "task_horizon", False)
+    assert (opts.flag_rule, opts.after_end) == ("at_or_above", "task_horizon")
     with pytest.raises(ConfigError, match="--flag-rule"):
         ProtocolConfig(flag_rule="ge")

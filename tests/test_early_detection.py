@@ -66,7 +66,7 @@ def _early(bands, **kw):
 
 def test_lead_time_and_rates_per_mode_under_two_bands():
     bands = np.array([[0.5, 0.5, 0.5, 0.5], [0.95, 0.95, 0.95, 0.95]], np.float32)
-    out = _early(bands, strict=False)
+    out = _early(bands, rule="at_or_above")
     # band 0.5, s_t >= δ_t: first flags r0 1, r1 1, r2 never, r3 1 (a tie flags)
     np.testing.assert_array_equal(out["lead_calls"][0], [2.0, -1.0, NAN, NAN])
     np.testing.assert_array_equal(out["lead_s"][0], [0.5, -0.25, NAN, NAN])

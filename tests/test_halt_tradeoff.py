@@ -20,7 +20,7 @@ def test_one_minus_t_det_is_the_share_of_failure_calls_a_halt_skips():
     mask = np.arange(8)[None] < lengths[:, None]
     band = np.full((1, 8), 2.5, np.float32)
     out = metrics.cp_metrics(scores, mask, lengths, labels, band)
-    first = np.asarray(conformal.first_flag(scores, mask, band[0], strict=True))
+    first = np.asarray(conformal.first_flag(scores, mask, band[0], rule="above"))
     saved = [1 - (first[i] + 1) / lengths[i] if first[i] >= 0 else 0.0 for i in range(3)]
     assert first.tolist() == [5, -1, 2, -1, 3]
     assert 1 - float(out["t_det"][0]) == pytest.approx(np.mean(saved), abs=1e-6)

@@ -13,12 +13,14 @@ over a store (tests/test_cli_validation.py); export --out over foreign directori
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import hashlib
 import importlib.util
 import json
 import os
 from pathlib import Path
+import shutil
 import stat
 import subprocess
 import sys
@@ -258,7 +260,7 @@ def test_a_manifest_linked_to_dev_zero_is_refused(tmp_path, capsys):
     src = _store(tmp_path / "src")
     (src / S.MANIFEST).unlink()
     (src / S.MANIFEST).symlink_to("/dev/zero")
-    refused(capsys, ["merge", str(src), "--out", str(tmp_path / "dest")], tmp_path, "is a character device")
+    refused(capsys, ["merge", str(src), "--out", str(tmp_path / "dest")], tmp_path, "outside the store")
 
 
 def test_a_manifest_that_is_a_directory_is_refused(tmp_path, capsys):
@@ -473,3 +475,59 @@ def test_a_failing_file_system_is_one_line_naming_the_path(tmp_path, capsys, sma
     line = refused(capsys, argv, tmp_path, os.strerror(code))
     assert str(out) in line
 
+
+# ----------------------------------------------------------------------------- the classes of the last four probes
+
+
+@pytest.mark.parametrize("line", ["null", "[]", "[1, 2]", "3", '"task000_ep0000"', "true"])
+def test_every_manifest_line_that_is_not_an_object_is_refused(tmp_path, capsys, line):
+    src = _store(tmp_path / "src")
+    with open(src / S.MANIFEST, "a", encoding="utf-8") as f:
+        f.write(line + "\n")
+    refused(capsys, ["merge", str(src), "--out", str(tmp_path / "dest")], tmp_path, "not an object")
+
+
+@pytest.mark.parametrize("name", ["episodes", S.MANIFEST])
+def test_a_path_inside_a_store_that_resolves_outside_it_is_refused(tmp_path, capsys, name):
+    src = _store(tmp_path / "src")
+    outside = tmp_path / "elsewhere" / name
+    outside.parent.mkdir()
+    shutil.move(src / name, outside)
+    (src / name).symlink_to(outside, target_is_directory=outside.is_dir())
+    line = refused(capsys, ["merge", str(src), "--out", str(tmp_path / "dest")], tmp_path, "outside the store")
+    assert "put the files themselves in the store" in line
+    with pytest.raises(S.StoreError, match="outside the store"):
+        S.read_manifest(src)
+
+
+@pytest.fixture
+def full_disk(tmp_path):
+    """A real file system with no space left: a small tmpfs filled by a file of the test's (skipped where this
+    process may not mount one)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    mount = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mnt)], capture_output=True)
+    if mount.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mount.stderr.decode().strip()}")
+    try:
+        with open(mnt / "filler", "wb", buffering=0) as f, contextlib.suppress(OSError):
+            while True:
+                f.write(b"\0" * 4096)
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+@pytest.mark.parametrize("command", ["merge", "evaluate", "online", "view", "train", "export"])
+def test_every_command_that_writes_onto_a_full_disk_is_one_line_and_leaves_it_unchanged(
+        capsys, small_store, trained, full_disk, command):
+    if command == "view" and not HAVE_RERUN:
+        pytest.skip("view needs the rerun extra")
+    out = full_disk / "out"
+    argv = {"merge": ["merge", str(small_store), "--out", str(out)],
+            "evaluate": ["evaluate", "--store", str(small_store), "--detector", str(trained), "--out", str(out)],
+            "online": ["online", "--detector", str(trained), "--store", str(small_store), "--out", str(out)],
+            "view": ["view", str(small_store), "--save", str(full_disk / "v.rrd"), "--detector", str(trained)],
+            "train": ["train", "--store", str(small_store), "--out", str(out), *FAST],
+            "export": ["export", "--format", "lerobot", str(small_store), str(out)]}[command]
+    refused(capsys, argv, full_disk, os.strerror(errno.ENOSPC))

@@ -225,18 +225,20 @@ def test_the_newer_entries_follow_table_1_keyword_built_each_with_a_reference_te
 
 
 def test_methods_option_takes_the_newer_keys(tmp_path, monkeypatch):
-    """``safe-jax baselines --methods`` hands its keys to the registry: the newer ones are accepted there."""
+    """``safe-jax baselines --methods`` hands its keys to the registry: the newer ones are accepted there; and
+    its ``--flag-rule`` reaches the harness's measure options."""
     seen = {}
 
-    def fake_run(batches, *, seeds, methods, alphas, options):
-        seen["methods"] = registry.select(methods)
+    def fake_run(batches, *, seeds, methods, alphas, options, measure):
+        seen["methods"], seen["rule"] = registry.select(methods), measure.flag_rule
         raise SystemExit(0)
 
     monkeypatch.setattr(cli, "load_for_baselines", lambda store, features: {})
     monkeypatch.setattr(cli.harness, "run_baselines", fake_run)
     with pytest.raises(SystemExit):
-        cli.main(["--store", str(tmp_path), "--methods", "fiper,tdqc,acc,llmd_call"])
+        cli.main(["--store", str(tmp_path), "--methods", "fiper,tdqc,acc,llmd_call", "--flag-rule", "at_or_above"])
     assert [b.key for b in seen["methods"]] == ["fiper", "tdqc", "acc", "llmd_call"]
+    assert seen["rule"] == "at_or_above"
 
 
 def test_the_evaluate_report_ends_with_the_newer_detectors_metrics(tmp_path, monkeypatch):

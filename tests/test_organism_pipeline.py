@@ -131,7 +131,8 @@ def test_every_command_of_the_real_chain_parses(tmp_path):
     pytest.importorskip("openpi")
     chain = P.stages(tmp_path / "cache", tmp_path / "organisms")
     names = [s.name for s in chain]
-    assert names[:4] == ["demos", "bc:pi0", "rollouts:pi0:libero_object", "rollouts:pi0:libero_object_swap"]
+    # every BC stage runs while the demos are in the cache; rollouts need only the committed checkpoints
+    assert names[:5] == ["demos", "bc:pi0", "bc:pi05", "bc:pi0_fast", "rollouts:pi0:libero_object"]
     assert {f"bc:{k}" for k in P.KINDS} | {f"evaluate:{k}" for k in P.KINDS} <= set(names)
     for stage in chain:
         for argv in stage.commands:

@@ -70,7 +70,7 @@ def test_flag_is_strict_and_t_det_normalisers_are_the_documented_ones():
     lengths, labels = [4, 2], [1, 1]
     paper = _one(scores, lengths, labels, band)
     assert paper["tpr"] == 0.5 and paper["t_det"] == pytest.approx(((2 + 1) / 4 + 1.0) / 2)
-    ge = _one(scores, lengths, labels, band, strict=False)
+    ge = _one(scores, lengths, labels, band, rule="at_or_above")
     assert ge["t_det"] == pytest.approx(((1 + 1) / 4 + 1.0) / 2)
     longest = _one([[0.0, 2.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]], [2, 4], [1, 1], band, t_det_norm="longest")
     # the authors' first / T_max, 0-based with no +1; own length would give (2/2 + 1) / 2
@@ -99,7 +99,7 @@ def test_conservative_band_covers_at_least_one_minus_alpha_on_exchangeable_succe
         y = np.cumsum(rng.random((n_cal + n_test, T)), axis=1).astype(np.float32)
         for rule in cover:
             b = conformal.calibrate(y[:n_cal], np.full(n_cal, T), [alpha], seed=d, quantile=rule).upper[0]
-            flag = conformal.first_flag(jnp.asarray(y[n_cal:]), jnp.ones((n_test, T), bool), b, strict=True)
+            flag = conformal.first_flag(jnp.asarray(y[n_cal:]), jnp.ones((n_test, T), bool), b, rule="above")
             cover[rule].append(float((np.asarray(flag) < 0).mean()))
     assert np.mean(cover["conservative"]) >= 1 - alpha
     assert np.mean(cover["conservative"]) > np.mean(cover["authors"])

@@ -79,7 +79,8 @@ DETECTOR_FEATURE = {"pi0": "pi0/pre_velocity:hori=first,diff=last", "pi05": "pi0
 
 
 def stages(cache: Path, products: Path) -> list[Stage]:
-    """The v3 chain: demos -> bc:KIND -> rollouts:KIND:SUITE -> stores:KIND -> evaluate:KIND."""
+    """The v3 chain: demos -> bc:KIND (every kind, while the demos are in this machine's cache) ->
+    rollouts:KIND:SUITE (from the committed compact checkpoint, on any machine) -> stores:KIND -> evaluate:KIND."""
     demos = cache / "demos"
     logs = products / "logs"
     out = [Stage("demos", (
@@ -88,12 +89,14 @@ def stages(cache: Path, products: Path) -> list[Stage]:
         ("organism", "summary", "--stores", str(demos), "--seen", SEEN, "--out", str(products / "demos.md"))),
         inputs=(), cache=(demos,), products=(products / "demos.md",))]
     for kind in KINDS:
-        full, compact, stores = cache / "bc" / kind, products / kind, products / "stores" / kind
+        full, compact = cache / "bc" / kind, products / kind
         out.append(Stage(f"bc:{kind}", (
             ("organism", "train", "--demos", str(demos), "--out", str(full), "--tasks", SEEN, "--num-steps", "6000",
              *TRAIN_ARGS[kind], "--log", str(logs / f"bc_{kind}.log")),
             ("organism", "compact", "--checkpoint", str(full), "--out", str(compact), "--overwrite")),
             inputs=(demos,), cache=(full,), products=(compact, logs / f"bc_{kind}.log")))
+    for kind in KINDS:
+        compact, stores = products / kind, products / "stores" / kind
         for suite, tasks, episodes in SUITES:
             out.append(Stage(f"rollouts:{kind}:{suite}", (
                 ("organism", "rollouts", "--policy", str(compact), "--out", str(cache / "rollouts" / kind / suite),
@@ -222,7 +225,7 @@ def run_stage(stage: Stage, products: Path, *, all_stages: Sequence[Stage], log=
     if rc == 0:
         rec["commands"] = [["safe-jax", *argv] for argv in stage.commands]
         rec["products"] = {str(p): digest(p) for p in stage.products}
-        rec["cache"] = [str(p) for p in stage.cache]
+        rec["cache"] = {str(p): digest(p) for p in stage.cache}  # what a rebuilt cache can be compared with
     path = record_path(products, stage)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic.write_text(path, json.dumps(rec, indent=1) + "\n")
@@ -263,8 +266,9 @@ def status_markdown(states: Sequence[StageState]) -> str:
     for s in states:
         runs = (s.record or {}).get("runs", [])
         wall = f"{s.wall_s / 60:.1f} min ({len(runs)} run{'s' * (len(runs) != 1)})" if runs else "–"
-        load = (f"{sum(r['load_1m']['mean'] for r in runs) / len(runs):.2f} / "
-                f"{max(r['load_1m']['max'] for r in runs):.2f}") if runs else "–"
+        loads = [r["load_1m"] for r in runs]  # a run recorded by hand may have only its start and end
+        load = (f"{sum(x.get('mean', (x['start'] + x['end']) / 2) for x in loads) / len(loads):.2f} / "
+                f"{max(x.get('max', max(x['start'], x['end'])) for x in loads):.2f}") if runs else "–"
         made = ", ".join(str(p) for p in s.stage.products) or "–"
         lines.append(f"| {s.stage.name} | {s.state} | {wall} | {load} | {made} |")
     nxt = next_pending(states)

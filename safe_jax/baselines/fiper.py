@@ -34,7 +34,7 @@ import optax
 from safe_jax.baselines.common import BaselineInputError, compact, map_chunks, scatter
 from safe_jax.baselines.learned_ood import MLP, OODConfig
 from safe_jax.baselines.store_keys import STORE_SAMPLES
-from safe_jax.method.conformal import conservative_quantile
+from safe_jax.method.conformal import conservative_quantile, flags
 
 Signal = Literal["rnd", "ace", "and"]
 SIGNALS: tuple[str, ...] = ("rnd", "ace", "and")
@@ -129,7 +129,7 @@ def alarm(rnd: np.ndarray, ace: np.ndarray, mask: np.ndarray, q_rnd: float, q_ac
     AND rule) or, for comparison, either one (``rule="or"``)."""
     if rule not in ("and", "or"):
         raise ValueError(f"rule must be 'and' or 'or', got {rule!r}")
-    fire_r, fire_e = np.asarray(rnd) > q_rnd, np.asarray(ace) > q_ace
+    fire_r, fire_e = (np.asarray(flags(x, q, "above")) for x, q in ((rnd, q_rnd), (ace, q_ace)))
     return ((fire_r & fire_e) if rule == "and" else (fire_r | fire_e)) & np.asarray(mask, bool)
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from safe_jax.baselines.harness import BaselineRun
-from safe_jax.evaluation.plots import plt
+from safe_jax.evaluation.plots import plt, save_png
 
 
 def plot_cp_curves(results: BaselineRun, path: str | Path, title: str = "eval-unseen, functional CP over α") -> Path:
@@ -28,9 +28,5 @@ def plot_cp_curves(results: BaselineRun, path: str | Path, title: str = "eval-un
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2, loc="lower right")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, dpi=130)

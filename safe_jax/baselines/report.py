@@ -16,7 +16,6 @@ from safe_jax.shared.json_types import to_json_types
 def save_report(results: BaselineRun, out_dir: str | Path) -> dict[str, Path]:
     """``results.json`` (NaN as null), ``table.md`` and ``cp_curves.png`` under ``out_dir``."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     paths = {"json": out / "results.json", "table": out / "table.md", "plot": out / "cp_curves.png"}
     payload = to_json_types(results.to_json(), nan_as_null=True)
     atomic.write_text(paths["json"], json.dumps(payload, indent=1, allow_nan=False))

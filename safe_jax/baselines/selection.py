@@ -72,7 +72,7 @@ def _cp(seen: RolloutBatch, seen_scores: Float[ArrayLike, "n_seen t_seen"], unse
 
 
 def _newer_metrics(unseen: RolloutBatch, scores: Scores, band: Band | None, *, probabilities: bool,
-                   strict: bool) -> dict[str, float]:
+                   rule: conformal.FlagRule) -> dict[str, float]:
     """The SeedResult's ``brier_unseen`` / ``ece_unseen`` (``probabilities``: the score is a per-call
     failure probability) and ``twa_unseen`` (a band, and both outcomes among the rollouts to weigh)."""
     out = {}
@@ -80,9 +80,9 @@ def _newer_metrics(unseen: RolloutBatch, scores: Scores, band: Band | None, *, p
         out["brier_unseen"] = calibration_metrics.brier_score(scores, unseen.labels, unseen.mask)
         out["ece_unseen"] = calibration_metrics.expected_calibration_error(scores, unseen.labels, unseen.mask)
     if band is not None and 0 < int(np.sum(unseen.labels)) < unseen.num:
-        # the flags the CP columns count (s_t > δ_t by default), so bal-acc and TWA judge the same alarms
+        # the flags the CP columns count (under the same rule), so bal-acc and TWA judge the same alarms
         first = conformal.first_flag(jnp.asarray(scores, jnp.float32), jnp.asarray(unseen.mask, bool),
-                                     jnp.asarray(band, jnp.float32), strict=strict)
+                                     jnp.asarray(band, jnp.float32), rule=rule)
         out["twa_unseen"] = calibration_metrics.time_weighted_accuracy(np.asarray(first), unseen.labels,
                                                                        unseen.lengths)
     return out
@@ -160,7 +160,7 @@ def evaluate_selected(
     modes = early.mode_names(ref.meta)  # the whole store's, so every seed lists the same modes
     early_seen, early_unseen = (
         early.measure(scores, part, horizon, band, alpha=alpha, modes=modes, seconds_per_call=measure.seconds_per_call,
-                      strict=measure.strict)
+                      rule=measure.flag_rule)
         for scores, part, horizon in ((seen_scores[best], seen_ref, horizon_seen),
                                       (unseen_scores[best], unseen_ref, horizon_unseen)))
     result = SeedResult(
@@ -174,7 +174,7 @@ def evaluate_selected(
         early_seen=early_seen,
         early_unseen=early_unseen,
         **_newer_metrics(unseen_ref, unseen_scores[best], band, probabilities=method.scores_are_probabilities,
-                         strict=measure.strict),
+                         rule=measure.flag_rule),
     )
     return result, SelectedScores(split.seed, configs[best], seen_scores[best], unseen_scores[best],
                                   extra_scores[best], band)

@@ -22,7 +22,9 @@ from safe_jax.baselines.loading import extras_in_every_episode, load_for_baselin
 from safe_jax.baselines.report import save_report
 from safe_jax.baselines.table import format_table
 from safe_jax.commands.output_targets import check_report_dir
+from safe_jax.evaluation.measure_options import MeasureOptions
 from safe_jax.evaluation.protocol_config import DEFAULT_ALPHAS
+from safe_jax.method import conformal
 from safe_jax.shared import checks
 from safe_jax.shared.errors import ConfigError
 
@@ -50,6 +52,8 @@ class BaselinesArgs:
     """Eval rows per distance block (memory vs speed)."""
     baselines_as: Literal["paper", "official"] = "paper"
     """'paper': the methods as the paper describes them; 'official': the authors' code's variants (docs/fidelity.md)"""
+    flag_rule: conformal.FlagRule = conformal.PAPER_FLAG_RULE
+    """a flag is s_t > δ_t ('above', the paper's rule) or s_t ≥ δ_t ('at_or_above', the authors' code)"""
 
     def __post_init__(self):
         checks.seeds(self.seeds)
@@ -69,7 +73,8 @@ def run(args: BaselinesArgs) -> harness.BaselineRun:
     batches = load_for_baselines(args.store, args.features)
     opts = registry.BaselineOptions(chunk=args.chunk, ood=dataclasses.replace(OODConfig(), steps=args.ood_steps),
                                     baselines_as=args.baselines_as)
-    results = harness.run_baselines(batches, seeds=args.seeds, methods=args.methods, alphas=args.alphas, options=opts)
+    results = harness.run_baselines(batches, seeds=args.seeds, methods=args.methods, alphas=args.alphas, options=opts,
+                                    measure=MeasureOptions(flag_rule=args.flag_rule))
     paths = save_report(results, args.out)
     print(format_table(results))
     print("wrote " + ", ".join(str(p) for p in paths.values()))

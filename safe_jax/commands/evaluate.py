@@ -96,9 +96,11 @@ def write_axes(out: Path, results, batch, shifted: dict, protocol_config: Protoc
 def _baseline_run(batch, out: Path, protocol_config: ProtocolConfig, baselines_as: str = "paper",
                   extra_evals=None):
     """Every Table 1 baseline under the protocol's splits, α and seconds per call; their own report goes
-    to ``out/baselines`` (``extra_evals``: also scored at each selected config, for the axes). The
-    baselines' CP columns keep cp_metrics' default rules, whatever SAFE's --t-det-norm / --after-end."""
-    measure = MeasureOptions(alpha=protocol_config.alpha, seconds_per_call=protocol_config.seconds_per_call)
+    to ``out/baselines`` (``extra_evals``: also scored at each selected config, for the axes). Every row
+    flags by SAFE's --flag-rule; the baselines' T-det keeps cp_metrics' default normalisation and end rule,
+    whatever SAFE's --t-det-norm / --after-end."""
+    measure = MeasureOptions(alpha=protocol_config.alpha, flag_rule=protocol_config.flag_rule,
+                             seconds_per_call=protocol_config.seconds_per_call)
     results = harness.run_baselines(batch, seeds=tuple(protocol_config.seeds), methods="all", measure=measure,
                                     split_rule=protocol_config.split_rule,
                                     options=registry.BaselineOptions(baselines_as=baselines_as),
@@ -173,11 +175,10 @@ def _evaluate_checkpoint(a: Evaluate) -> dict:
     horizon = metrics.task_min_lengths(batch.lengths, batch.task_ids)
     out = {"detector": str(a.detector), "store": str(a.store), "alpha": det.alpha}
     band = det.band()
-    a.out.mkdir(parents=True, exist_ok=True)
     for name, rows in parts.items():
         sub = batch.subset(rows)
         s = evaluate.detector_scores(det.config, det.params, batch, rows)
-        cp = metrics.cp_metrics(s, sub.mask, sub.lengths, sub.labels, band[None])
+        cp = metrics.cp_metrics(s, sub.mask, sub.lengths, sub.labels, band[None], rule=a.protocol.flag_rule)
         res = {
             "auc": float(metrics.auc_at_task_horizon(s, sub.mask, sub.labels, horizon[rows])),
             "auc_full": float(metrics.roc_auc(metrics.max_score_until(s, sub.mask), sub.labels)),
@@ -193,7 +194,7 @@ def _evaluate_checkpoint(a: Evaluate) -> dict:
                                 f"ROC-AUC, bal-acc and {'/'.join(missing)} are undefined")
         out[name] = to_json_types(res, nan_as_null=True)
         plots.score_curves(a.out / f"scores_{name}.png", s, sub.lengths, sub.labels, band, alpha=det.alpha,
-                           title=f"{det.config.kind} detector on {name} rollouts")
+                           rule=a.protocol.flag_rule, title=f"{det.config.kind} detector on {name} rollouts")
     atomic.write_text(a.out / "metrics.json", json.dumps(out, indent=1, allow_nan=False))
     print(json.dumps(out, indent=1))
     return out

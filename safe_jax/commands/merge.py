@@ -31,8 +31,13 @@ class Merge:
 def run(a: Merge) -> int:
     try:
         n = merge_stores(list(a.sources), a.out, features=a.features)
-    except OSError as e:  # a full disk, a read-only destination: the user's to fix, not a bug
-        raise StoreError(f"merging into {a.out}: {e}") from e
+    except (OSError, StoreError) as e:
+        if not (isinstance(e, OSError) or isinstance(e.__cause__, OSError)):
+            raise
+        # a full disk, a read-only destination: the user's to fix, not a bug
+        after = ("the episodes copied so far are kept: rerun to resume" if a.out.exists()
+                 else "nothing was left there: free space (or choose another --out) and rerun")
+        raise StoreError(f"merging into {a.out}: {e}; {after}") from e
     print(f"merge: {n} episode(s) from {len(a.sources)} store(s) into {a.out}", file=sys.stderr)
     return 0
 

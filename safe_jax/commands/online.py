@@ -119,7 +119,6 @@ def run(a: Online) -> dict:
     note = (f"{len(dets)} split(s) × {a.shuffles + 1} orders (collection order + {a.shuffles} shuffles); "
             f"γ_aci={a.gamma_aci:g}, γ_quantile={a.gamma_quantile:g}{' (band-only)' if a.band_only else ''}; "
             f"store {store_names}")
-    a.out.mkdir(parents=True, exist_ok=True)
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["split", "alpha", "method", "order", "position", "episode", "task", "label", "first_flag", "w",

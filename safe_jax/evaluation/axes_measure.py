@@ -69,7 +69,7 @@ def measure(scores: Scores, batch: RolloutBatch, group: PerRollout, valid: Rollo
         cp = opts.cp_rates(part_scores, part.mask, part.lengths, part.labels, np.asarray(band)[None], horizon)
         rates = {k: float(cp[k][0]) for k in RATES}
     early_metrics = early.measure(part_scores, part, horizon, band, alpha=opts.alpha, modes=opts.modes,
-                                  seconds_per_call=opts.seconds_per_call, strict=opts.strict)
+                                  seconds_per_call=opts.seconds_per_call, rule=opts.flag_rule)
     note = None
     if (only := part.only_outcome()) is not None:
         # ROC-AUC, bal-acc and the missing class's rates are undefined; the per-mode flag rates still hold

@@ -10,8 +10,7 @@ import numpy as np
 
 from safe_jax.evaluation.axes_input import AXES
 from safe_jax.evaluation.axes_markdown import auc_fraction_cells
-from safe_jax.evaluation.plots import plt
-from safe_jax.shared import atomic
+from safe_jax.evaluation.plots import plt, save_png
 
 
 def plot_axes(res: Mapping, path: Path) -> Path:
@@ -34,6 +33,4 @@ def plot_axes(res: Mapping, path: Path) -> Path:
     np.atleast_1d(panels)[0].set_ylabel("ROC-AUC (mean ± std over splits; gray: other baselines)")
     np.atleast_1d(panels)[0].legend(fontsize=7, loc="lower right")
     fig.tight_layout()
-    atomic.write_bytes(path, lambda f: fig.savefig(f, format="png", dpi=120))
-    plt.close(fig)
-    return path
+    return save_png(fig, path)

@@ -96,12 +96,13 @@ def auc_at_calls(scores: Scores, mask: Mask, labels: PerRollout, calls: Calls,
     return jax.vmap(one)(jnp.asarray(calls, jnp.int32))
 
 
-def lead_calls(scores: Scores, mask: Mask, band: Band, event_call: PerRollout, *, strict: bool = True) -> Lead:
+def lead_calls(scores: Scores, mask: Mask, band: Band, event_call: PerRollout, *,
+               rule: conformal.FlagRule = conformal.PAPER_FLAG_RULE) -> Lead:
     """Per rollout, ``event_call − first flag`` in policy calls; NaN where there is no event
     (``event_call < 0``) or no flag. Positive: the alarm came that many calls before the event.
-    ``strict``: a flag is s_t > δ_t (the paper's rule, :func:`safe_jax.evaluation.metrics.cp_metrics`' default)."""
+    ``rule``: :func:`safe_jax.method.conformal.flags`' (default the paper's s_t > δ_t, as the CP columns')."""
     first = conformal.first_flag(jnp.asarray(scores, jnp.float32), jnp.asarray(mask, bool), jnp.asarray(band),
-                                 strict=strict)
+                                 rule=rule)
     event = jnp.asarray(event_call, jnp.int32)
     return jnp.where((first >= 0) & (event >= 0), (event - first).astype(jnp.float32), jnp.nan)
 
@@ -128,19 +129,20 @@ def mean_by_mode(values: Lead, mode: PerRollout, num_modes: int) -> PerMode:
     return jnp.where(n > 0, s / jnp.maximum(n, 1.0), jnp.nan)
 
 
-@functools.partial(jax.jit, static_argnames=("num_modes", "strict"))
+@functools.partial(jax.jit, static_argnames=("num_modes", "rule"))
 def early_cp_metrics(scores: Scores, mask: Mask, bands: Bands, event_call: PerRollout, mode: PerRollout, *,
-                     num_modes: int, seconds_per_call: float | Scalar, strict: bool = True) -> dict[str, Array]:
+                     num_modes: int, seconds_per_call: float | Scalar,
+                     rule: conformal.FlagRule = conformal.PAPER_FLAG_RULE) -> dict[str, Array]:
     """Under each row of ``bands`` (one per α): per rollout ``lead_calls`` / ``lead_s`` [a, n], and per
     mode ``flag_rate`` (TPR per failure mode; FPR for success) [a, m], ``lead_calls_mean`` and
     ``lead_s_mean`` [a, m] (over the flagged rollouts with an event), ``flagged_before_event`` [a, m]
-    (fraction of a mode's rollouts with an event whose first flag came at or before it). ``strict``
+    (fraction of a mode's rollouts with an event whose first flag came at or before it). ``rule``
     as in :func:`safe_jax.evaluation.metrics.cp_metrics`, so these join its TPR/TNR columns under the same rule."""
     scores, mask = jnp.asarray(scores, jnp.float32), jnp.asarray(mask, bool)
 
     def one(band):
-        lead = lead_calls(scores, mask, band, event_call, strict=strict)
-        flagged = conformal.first_flag(scores, mask, band, strict=strict) >= 0
+        lead = lead_calls(scores, mask, band, event_call, rule=rule)
+        flagged = conformal.first_flag(scores, mask, band, rule=rule) >= 0
         has_event = jnp.asarray(event_call) >= 0
         return {
             "lead_calls": lead,
@@ -188,12 +190,13 @@ def encode_modes(records: Iterable[Mapping], names: Sequence[str]) -> tuple[PerR
 def measure(scores: Scores, part: RolloutBatch, task_horizon: PerRollout, band: Band | None, *,
             alpha: float | None,
             modes: Sequence[str], seconds_per_call: float = SECONDS_PER_CALL,
-            fractions: Sequence[float] = FRACTIONS, calls: Sequence[int] = CALLS, strict: bool = True) -> EarlyMetrics:
+            fractions: Sequence[float] = FRACTIONS, calls: Sequence[int] = CALLS,
+            rule: conformal.FlagRule = conformal.PAPER_FLAG_RULE) -> EarlyMetrics:
     """One detector's early-detection metrics on one split part (``part``'s rows of ``scores``).
 
     ``task_horizon``: T_task of ``part``'s rollouts, the headline's (fraction 1 reproduces its AUC
     exactly). ``band``: the CP band of ``alpha`` (the operating point), flagged with the CP columns'
-    rule (``strict``: s_t > δ_t, else s_t ≥ δ_t); no band (too few successes to calibrate), no ``modes``
+    ``rule`` (:func:`safe_jax.method.conformal.flags`); no band (too few successes to calibrate), no ``modes``
     or no metadata: the AUCs only."""
     s, mask, labels = jnp.asarray(scores, jnp.float32), jnp.asarray(part.mask), jnp.asarray(part.labels)
     as_floats = (lambda x: tuple(float(v) for v in np.asarray(x, np.float64).reshape(-1)))
@@ -207,7 +210,7 @@ def measure(scores: Scores, part: RolloutBatch, task_horizon: PerRollout, band: 
         return aucs
     ids, events = encode_modes(part.meta, modes)
     out = early_cp_metrics(s, mask, jnp.asarray(band, jnp.float32)[None], events, ids, num_modes=len(modes),
-                           seconds_per_call=float(seconds_per_call), strict=strict)
+                           seconds_per_call=float(seconds_per_call), rule=rule)
     known = ids >= 0
     count = (lambda keep: tuple(int(c) for c in np.bincount(ids[keep], minlength=len(modes))))
     return dataclasses.replace(

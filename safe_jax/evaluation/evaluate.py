@@ -216,7 +216,7 @@ def _finish_seed(
     band, modes = by_rule[pcfg.cp_quantile].at(pcfg.alpha), early.mode_names(batch.meta)
     early_by = {name: early.measure(scores[name], batch.subset(rows), horizon[rows], band, alpha=pcfg.alpha,
                                     modes=modes, seconds_per_call=pcfg.seconds_per_call,
-                                    strict=pcfg.flag_rule == "above")
+                                    rule=pcfg.flag_rule)
                 for name, rows in parts.items()}
     result = SeedResult(
         seed=seed, config=fit.chosen, auc_seen=auc["seen"], auc_unseen=auc["unseen"], grid_auc_seen=grid_aucs,

@@ -4,8 +4,9 @@
   rollout at success, so failures are always longest and ``s_t = t`` would otherwise be a
   perfect detector. Failure = positive class.
 * Under a CP band: TPR, TNR, balanced accuracy, T-det, for every α. A rollout is flagged at the
-  first step with s_t > δ_t (the paper's strict rule, §4); ``strict=False`` flags at s_t ≥ δ_t,
-  the rule of the authors' ``metrics.py`` and of the online monitor. T-det (paper: "the relative
+  first step that flags under ``rule`` (:func:`safe_jax.method.conformal.flags`): by default s_t > δ_t,
+  the paper's rule (§4); ``"at_or_above"`` flags at s_t ≥ δ_t, the rule of the authors' ``metrics.py``
+  and of the online monitor. T-det (paper: "the relative
   timestep where s_t > δ_t for the first time", 1 if never, averaged over failures) is, by
   default, (first flagged step + 1) / the rollout's own length, so a flag at a rollout's last
   step is 1, like no flag (``t_det_norm="own"``); ``"longest"`` is the authors' first flagged
@@ -43,8 +44,6 @@ AUC = Float[Array, ""]
 RocPoints = Float[np.ndarray, " k"]  # one point per distinct threshold (+ the origin)
 
 TDetNorm = Literal["own", "longest"]
-FlagRule = Literal["above", "at_or_above"]
-FLAG_RULES: tuple[str, ...] = ("above", "at_or_above")
 AfterEnd = Literal["stop", "hold_last", "task_horizon"]
 T_DET_NORMS: tuple[str, ...] = ("own", "longest")
 AFTER_END_RULES: tuple[str, ...] = ("stop", "hold_last", "task_horizon")
@@ -113,14 +112,14 @@ def auc_at_task_horizon(
     return roc_auc(max_score_until(scores, mask, horizon), labels, valid)
 
 
-def _cp_one(scores, mask, lengths, labels, band, valid, horizon, *, strict, t_det_norm, after_end):
+def _cp_one(scores, mask, lengths, labels, band, valid, horizon, *, rule, t_det_norm, after_end):
     if after_end == "hold_last":  # the authors' "by final end": last score held to the longest rollout
         longest = jnp.max(jnp.where(valid, lengths, 1))
         scores = conformal.pad_with_last(scores, lengths)
         mask = jnp.broadcast_to(jnp.arange(scores.shape[-1])[None, :] < longest, scores.shape)
     elif after_end == "task_horizon":  # the authors' "by earliest stop": flags before T_task only
         mask = mask & (jnp.arange(scores.shape[-1])[None, :] < horizon[:, None])
-    first = conformal.first_flag(scores, mask, band, strict=strict)
+    first = conformal.first_flag(scores, mask, band, rule=rule)
     flagged = first >= 0
     pos = (labels == 1) & valid
     neg = (labels == 0) & valid
@@ -142,15 +141,15 @@ def _cp_one(scores, mask, lengths, labels, band, valid, horizon, *, strict, t_de
     return {"tpr": tpr, "tnr": tnr, "fpr": 1.0 - tnr, "bal_acc": 0.5 * (tpr + tnr), "t_det": t_det}
 
 
-@functools.partial(jax.jit, static_argnames=("strict", "t_det_norm", "after_end"))
+@functools.partial(jax.jit, static_argnames=("rule", "t_det_norm", "after_end"))
 def cp_metrics(
     scores: Scores, mask: Mask, lengths: PerRollout, labels: PerRollout, bands: Bands, valid: RolloutMask | None = None,
-    *, strict: bool = True, t_det_norm: TDetNorm = "own", after_end: AfterEnd = "stop",
+    *, rule: conformal.FlagRule = conformal.PAPER_FLAG_RULE, t_det_norm: TDetNorm = "own", after_end: AfterEnd = "stop",
     horizon: PerRollout | None = None,
 ) -> dict[str, PerBand]:
     """TPR / TNR / FPR / bal-acc / T-det under each row of ``bands`` (keys of results.CP_RATES).
 
-    Defaults are the paper's (module docstring); ``strict=False`` flags at s_t ≥ δ_t (the authors'
+    Defaults are the paper's (module docstring); ``rule="at_or_above"`` flags at s_t ≥ δ_t (the authors'
     and the online monitor's rule), ``t_det_norm``/``after_end`` give the authors' variants;
     ``after_end="task_horizon"`` needs ``horizon`` (T_task per rollout)."""
     if valid is None:
@@ -159,7 +158,7 @@ def cp_metrics(
         if after_end == "task_horizon":
             raise ValueError("after_end='task_horizon' needs the rollouts' T_task as horizon")
         horizon = jnp.full(labels.shape, scores.shape[-1])
-    one = functools.partial(_cp_one, strict=strict, t_det_norm=t_det_norm, after_end=after_end)
+    one = functools.partial(_cp_one, rule=rule, t_det_norm=t_det_norm, after_end=after_end)
     return jax.vmap(one, in_axes=(None, None, None, None, 0, None, None))(
         scores, mask, lengths, labels, bands, valid, horizon)
 

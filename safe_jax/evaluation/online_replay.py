@@ -12,8 +12,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 import dataclasses
-import os
-from pathlib import Path
 
 import jax.numpy as jnp
 from jaxtyping import Float, Int
@@ -159,7 +157,7 @@ def plot_running_fpr(path, per_split: Sequence[Mapping[str, StreamResult]], alph
                      methods: Sequence[str], *, title: str = "", note: str = ""):
     """Running FPR on successes vs the number of successes seen, mean over streams, one panel per α,
     with the target α dashed."""
-    from safe_jax.evaluation.plots import plt  # matplotlib (Agg): only when a plot is asked for
+    from safe_jax.evaluation.plots import plt, save_png  # matplotlib (Agg): only when a plot is asked for
 
     fig, axes = plt.subplots(1, len(alphas), figsize=(3.2 * len(alphas), 3.2), sharey=True, squeeze=False)
     for i, (a, ax) in enumerate(zip(alphas, axes[0], strict=True)):
@@ -182,10 +180,4 @@ def plot_running_fpr(path, per_split: Sequence[Mapping[str, StreamResult]], alph
     if note:
         fig.text(0.995, 0.005, note, ha="right", va="bottom", fontsize=7, color="0.4")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
-    os.replace(tmp, path)  # atomic: a reader sees the old plot or the new one
-    return path
+    return save_png(fig, path)

@@ -2,7 +2,8 @@
 episode per failure mode, with its event step), ROC curves (seen / unseen), early-detection AUC vs
 fraction of the task horizon, and the bal-acc vs T-det trade-off across α.
 
-A "flag" is s_t > δ_t everywhere here: the strict rule of the CP columns the plots sit beside."""
+A first flag is marked under ``rule`` (:func:`safe_jax.method.conformal.flags`; default the paper's s_t > δ_t),
+the rule of the CP columns the plots sit beside."""
 
 from __future__ import annotations
 
@@ -15,6 +16,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from safe_jax.evaluation import metrics
+from safe_jax.method import conformal
+from safe_jax.shared import atomic
 
 
 def _finish(fig, ax, path: Path, title_note: str = "", *, xlabel: str, ylabel: str, title: str,
@@ -30,14 +33,22 @@ def _finish(fig, ax, path: Path, title_note: str = "", *, xlabel: str, ylabel: s
     if title_note:
         fig.text(0.995, 0.005, title_note, ha="right", va="bottom", fontsize=7, color="0.4")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
+
+
+def save_png(fig, path, *, dpi: int = 120) -> Path:
+    """``fig`` as the PNG ``path``, written atomically (a reader sees the old plot or the new one; a full disk
+    leaves neither a half file nor the directories made for it), and closed."""
+    try:
+        atomic.write_bytes(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
+    finally:
+        plt.close(fig)
+    return Path(path)
 
 
 def score_curves(
-    path, scores, lengths, labels, band, *, alpha: float, names=None, title="", note="", max_rollouts=8
+    path, scores, lengths, labels, band, *, alpha: float, names=None, title="", note="", max_rollouts=8,
+    rule: conformal.FlagRule = conformal.PAPER_FLAG_RULE,
 ) -> Path:
     """Example rollouts' failure scores s_t with the CP threshold; a marker at the first flag."""
     scores, lengths, labels = np.asarray(scores), np.asarray(lengths), np.asarray(labels)
@@ -56,7 +67,7 @@ def score_curves(
         L = int(lengths[i])
         c = "tab:red" if labels[i] == 1 else "tab:green"
         ax.plot(np.arange(L), scores[i, :L], color=c, lw=1, alpha=0.8)
-        hit = np.flatnonzero(scores[i, :L] > band_full[:L])
+        hit = np.flatnonzero(np.asarray(conformal.flags(scores[i, :L], band_full[:L], rule)))
         if hit.size:
             ax.plot(hit[0], scores[i, hit[0]], "x", color="k", ms=6)
     ax.plot([], [], color="tab:red", label="failed rollout")
@@ -90,7 +101,7 @@ def balacc_vs_tdet(path, methods: dict, *, title="", note="") -> Path:
 
 
 def failure_mode_curves(path, episodes, band, *, alpha: float, seconds_per_call: float | None = None, title="",
-                        note="") -> Path:
+                        note="", rule: conformal.FlagRule = conformal.PAPER_FLAG_RULE) -> Path:
     """``episodes``: (label, scores [L], event call or None) each; their s_t against the CP band
     δ_t, the event call as a dashed vertical line in the curve's colour and the first flag as an x."""
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
@@ -103,12 +114,12 @@ def failure_mode_curves(path, episodes, band, *, alpha: float, seconds_per_call:
         scores = np.asarray(scores, np.float64)
         c = "tab:green" if label.startswith("success") else next(fails, "0.3")
         ax.plot(np.arange(len(scores)), scores, color=c, lw=1.4, label=label)
-        hit = np.flatnonzero(scores > band_full[: len(scores)])
+        hit = np.flatnonzero(np.asarray(conformal.flags(scores, band_full[: len(scores)], rule)))
         if hit.size:
             ax.plot(hit[0], scores[hit[0]], "x", color=c, ms=9, mew=2)
         if event is not None:
             ax.axvline(int(event), color=c, ls="--", lw=1.2)
-    ax.plot([], [], "x", color="k", label="first flag ($s_t > δ_t$)")
+    ax.plot([], [], "x", color="k", label=f"first flag ($s_t {'>' if rule == 'above' else '≥'} δ_t$)")
     ax.plot([], [], "--", color="k", lw=1.2, label="failure event (certain from here)")
     xlabel = "policy call t" + (f" (1 call = {seconds_per_call:g} s)" if seconds_per_call else "")
     return _finish(fig, ax, Path(path), note, xlabel=xlabel, ylabel="failure score $s_t$",

@@ -50,7 +50,7 @@ class ProtocolConfig:
     """'mean': one configuration by eval-seen ROC-AUC averaged over the seeds (the authors'); 'per_seed'"""
     cp_quantile: conformal.QuantileRule = "authors"
     """the band the CP columns use: 'authors' (interpolated quantile) or 'conservative' (finite-sample)"""
-    flag_rule: metrics.FlagRule = "above"
+    flag_rule: conformal.FlagRule = conformal.PAPER_FLAG_RULE
     """a flag is s_t > δ_t ('above', the paper's rule) or s_t ≥ δ_t ('at_or_above', the authors' code)"""
     t_det_norm: metrics.TDetNorm = "own"
     """T-det's normaliser: 'own' rollout length (+1), or 'longest' rollout (the authors' first/T_max)"""
@@ -68,7 +68,7 @@ class ProtocolConfig:
         checks.positive(self.seconds_per_call, name="--seconds-per-call")
         choices = {"split_rule": splits.SPLIT_RULES, "select": ("mean", "per_seed"),
                    "cp_quantile": conformal.QUANTILE_RULES, "t_det_norm": metrics.T_DET_NORMS,
-                   "after_end": metrics.AFTER_END_RULES, "flag_rule": metrics.FLAG_RULES}
+                   "after_end": metrics.AFTER_END_RULES, "flag_rule": conformal.FLAG_RULES}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise checks.ConfigError(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}, "

@@ -15,6 +15,7 @@ from safe_jax.evaluation import early, early_report, metrics, plots
 from safe_jax.evaluation.early_report import fmt
 from safe_jax.evaluation.evaluate import ProtocolResult
 from safe_jax.evaluation.results import MethodResult
+from safe_jax.method import conformal
 from safe_jax.rollouts.store import RolloutBatch
 from safe_jax.rollouts.synthetic import is_synthetic
 from safe_jax.shared import atomic
@@ -133,7 +134,6 @@ def write_report(
     :func:`safe_jax.baselines.harness.report_rows`) join the same table; ``extra_tables`` (markdown) end
     table.md. Returns what metrics.json holds."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     synthetic = is_synthetic(batch)
     banner = SYNTHETIC_BANNER if synthetic else ""
     note = SYNTHETIC_BANNER if synthetic else f"rollouts: {store} ({batch.num} episodes)"
@@ -163,6 +163,7 @@ def write_report(
             sub = batch.subset(parts[part])
             pngs.append(plots.score_curves(
                 out / f"scores_{name}_{part}.png", r0.scores[part], sub.lengths, sub.labels, band, alpha=alpha,
+                rule=(proto or {}).get("flag_rule", conformal.PAPER_FLAG_RULE),
                 title=f"{name}: eval-{part} rollouts (split seed {split.seed})", note=banner,
             ))
         curves = {}
@@ -243,7 +244,8 @@ def _failure_modes_plot(out: Path, results: ProtocolResult, batch: RolloutBatch,
     spc = results.protocol.get("seconds_per_call") if results.protocol else None
     return plots.failure_mode_curves(
         out / "failure_modes.png", [e[1:] for e in episodes], r0.bands.at(alpha), alpha=alpha,
-        seconds_per_call=spc, title=f"{name}: one episode per failure mode (split seed {r0.split.seed})", note=note)
+        seconds_per_call=spc, title=f"{name}: one episode per failure mode (split seed {r0.split.seed})", note=note,
+        rule=(results.protocol or {}).get("flag_rule", conformal.PAPER_FLAG_RULE))
 
 
 def _default(o):

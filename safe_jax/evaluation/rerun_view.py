@@ -21,9 +21,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 import dataclasses
+import errno
 import json
 import os
 from pathlib import Path
+import shutil
 from typing import Any
 
 import numpy as np
@@ -33,6 +35,7 @@ from safe_jax.method import checkpoint, conformal
 from safe_jax.rollouts.store import StoreError, episode_path, load_rollouts, read_episode, read_manifest
 from safe_jax.rollouts.video import episode_frames
 from safe_jax.shared import atomic
+from safe_jax.shared.errors import OutputError
 
 APPLICATION_ID = "safe-jax"
 TIMELINE = "call"
@@ -52,8 +55,9 @@ class EpisodeTrace:
 
     @property
     def first_flag(self) -> int | None:
-        """The first call with score >= threshold (both finite), or None: the monitor's rule."""
-        hit = np.isfinite(self.score) & np.isfinite(self.threshold) & (self.score >= self.threshold)
+        """The first call that flags under the monitor's rule (score and threshold finite), or None."""
+        finite = np.isfinite(self.score) & np.isfinite(self.threshold)
+        hit = finite & np.asarray(conformal.flags(self.score, self.threshold, conformal.MONITOR_FLAG_RULE))
         return int(np.argmax(hit)) if hit.any() else None
 
     @property
@@ -205,14 +209,20 @@ def write_view(store: str | os.PathLike, save: str | os.PathLike, *, detector: s
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"view:{Path(store).resolve()}")
         rr.set_log_time_enabled(False, recording=rec)  # a view of stored data: its content, not when it was made
         layout = blueprint(trs[0].key, camera=frames[trs[0].key] is not None) if trs else None
-        rec.save(str(tmp), default_blueprint=layout)
-        rec.send_recording_name(f"safe-jax view {Path(store).name}")
-        rec.log("/", rr.TextDocument(json.dumps({"store": str(store), "episodes": len(trs),
-                                                 "source": trs[0].source if trs else None})), static=True)
-        for tr in trs:
-            log_episode(rec, tr, frames[tr.key], jpeg_quality=jpeg_quality)
-        rec.flush()
-        rec.disconnect()
+        try:
+            rec.save(str(tmp), default_blueprint=layout)
+            rec.send_recording_name(f"safe-jax view {Path(store).name}")
+            rec.log("/", rr.TextDocument(json.dumps({"store": str(store), "episodes": len(trs),
+                                                     "source": trs[0].source if trs else None})), static=True)
+            for tr in trs:
+                log_episode(rec, tr, frames[tr.key], jpeg_quality=jpeg_quality)
+            rec.flush()
+            rec.disconnect()
+        except RuntimeError as e:  # Rerun's file writer failed (a full disk); its error carries no errno
+            free = shutil.disk_usage(save.parent).free
+            raise OutputError(save, OSError(errno.ENOSPC if free < (1 << 20) else errno.EIO,
+                                            f"the Rerun file writer failed ({e}); {free} bytes free on "
+                                            f"{save.parent}: free space and rerun")) from None
     return trs
 
 

@@ -19,9 +19,11 @@ The authors' code (and this module's default) takes numpy's interpolated quantil
 coverage guarantee P(new success inside the band) ≥ 1 − α needs the finite-sample index
 (``"conservative"``): at n2 = 28, α = 0.15 the interpolated band covers ≈ 0.82 in expectation.
 
-:func:`first_flag` flags the first t with s_t ≥ band(t) by default (the online monitor's rule,
-kept so offline and streaming flags agree bit for bit); ``strict=True`` is the paper's s_t > δ_t,
-what :func:`safe_jax.evaluation.metrics.cp_metrics` uses. All α are calibrated in one vmapped call.
+The flag rule is one comparison, :func:`flags`, which everything that decides a flag calls (the live
+monitor, the metrics, early detection, the plots, the baselines): ``"above"`` is the paper's s_t > δ_t
+(§4; the evaluation's default, :data:`PAPER_FLAG_RULE`), ``"at_or_above"`` is s_t ≥ δ_t, the authors'
+code's and the live monitor's (:data:`MONITOR_FLAG_RULE`, so offline replays of the monitor agree with
+it bit for bit). All α are calibrated in one vmapped call.
 """
 
 from __future__ import annotations
@@ -45,6 +47,10 @@ from safe_jax.shared.errors import ConfigError, SafeJaxError
 D1_FRACTION = 0.3
 H_EPS = 1e-8
 QuantileRule = Literal["authors", "conservative"]
+FlagRule = Literal["above", "at_or_above"]
+FLAG_RULES: tuple[str, ...] = ("above", "at_or_above")
+PAPER_FLAG_RULE: FlagRule = "above"
+MONITOR_FLAG_RULE: FlagRule = "at_or_above"
 QUANTILE_RULES: tuple[str, ...] = ("authors", "conservative")
 
 # Shapes of this module only (jaxtyping; n rollouts, t steps, a calibrated α); the shared ones
@@ -233,9 +239,18 @@ def extend_band(band: AnyBands, length: int) -> ExtendedBands:
     return band[..., idx]
 
 
-def first_flag(scores: Scores, mask: Mask, band: Band, *, strict: bool = False) -> FirstFlags:
-    """Per rollout, the index of the first valid step with s_t ≥ band(t) (``strict``: s_t > band(t),
-    the paper's rule), or -1 if never."""
+def flags(scores: ArrayLike, band: ArrayLike, rule: FlagRule) -> Array:
+    """Where a score flags against its band under ``rule``: the project's one definition of a flag."""
+    scores, band = jnp.asarray(scores), jnp.asarray(band)
+    if rule == "above":
+        return scores > band
+    if rule == "at_or_above":
+        return scores >= band
+    raise ValueError(f"unknown flag rule {rule!r}; expected one of {FLAG_RULES}")
+
+
+def first_flag(scores: Scores, mask: Mask, band: Band, *, rule: FlagRule = MONITOR_FLAG_RULE) -> FirstFlags:
+    """Per rollout, the index of the first valid step that flags under ``rule`` (:func:`flags`), or -1 if never."""
     b = extend_band(band, scores.shape[-1])
-    hit = ((scores > b) if strict else (scores >= b)) & mask
+    hit = flags(scores, b, rule) & mask
     return jnp.where(hit.any(-1), jnp.argmax(hit, axis=-1), -1).astype(jnp.int32)

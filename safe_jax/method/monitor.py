@@ -21,6 +21,7 @@ from jaxtyping import ArrayLike, Float
 import numpy as np
 
 from safe_jax.method import checkpoint as ckpt_lib
+from safe_jax.method import conformal
 from safe_jax.method import detectors as det_lib
 
 # Shapes (jaxtyping; t policy calls, d feature dim) of one episode's stream.
@@ -62,7 +63,8 @@ class Monitor:
         # says so, the caller reports it (the policy's safe/error and --on-monitor-error), and the
         # state does not advance, so one bad call does not poison the carry of the rest of the episode.
         valid = jnp.isfinite(score) & jnp.isfinite(threshold)
-        out = {"score": score, "threshold": threshold, "flag": (score >= threshold) & valid, "step": t, "valid": valid}
+        flag = conformal.flags(score, threshold, conformal.MONITOR_FLAG_RULE) & valid
+        out = {"score": score, "threshold": threshold, "flag": flag, "step": t, "valid": valid}
         new_state = jax.tree.map(lambda n, o: jnp.where(valid, n, o), {"carry": carry, "t": t + 1}, state)
         return new_state, out
 

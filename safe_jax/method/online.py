@@ -194,7 +194,7 @@ def _replay(cfg: OnlineConfig, parts: BandParts, scores: Array, mask: Array, lab
     def episode(state, xs):
         s, m, label, task = xs
         w = multiplier(cfg, parts, state, task)
-        first = conformal.first_flag(s[None], m[None], band_for(parts, w))[0]
+        first = conformal.first_flag(s[None], m[None], band_for(parts, w), rule=conformal.MONITOR_FLAG_RULE)[0]
         state = observe(cfg, parts, state, task, label == 0, first >= 0)
         return state, {"first": first, "w": w}
 
@@ -258,8 +258,7 @@ def save_state(path: str | os.PathLike, cfg: OnlineConfig, parts: BandParts, sta
     path = Path(path)
     header = {"format": STATE_FORMAT, "config": dataclasses.asdict(cfg), "meta": meta or {}}
     arrays = {k: np.asarray(v) for k, v in {**_fields(parts), **_fields(state)}.items()}
-    return atomic.write_bytes(path, lambda f: np.savez(f, header=np.asarray(json.dumps(header)), **arrays),
-                              sync_dir=True)
+    return atomic.write_npz(path, {"header": np.asarray(json.dumps(header)), **arrays}, sync_dir=True)
 
 
 def _fields(x) -> dict:

@@ -91,11 +91,22 @@ def episodes_dir(root: Path) -> Path:
     return d
 
 
+def check_inside(root: str | os.PathLike, path: Path, what: str) -> None:
+    """Refuse ``path`` in store ``root`` when it resolves outside the store (a symlinked ``episodes/`` or
+    manifest): a reader opens nothing outside the store, whatever its links say."""
+    store = Path(root).resolve()
+    if not path.resolve().is_relative_to(store):
+        raise StoreError(f"{what} {path} resolves to {path.resolve()}, outside the store {store}; refusing to read "
+                         "it (put the files themselves in the store instead of a link)")
+
+
 def episode_files(root: Path) -> dict[str, Path]:
     """key -> file of every episode on disk. A name that cannot be a key, a file (e.g. a symlink)
     that resolves outside the store, or one that is not a regular file (a FIFO, a directory, a device
     named ``*.npz``) is an error: nothing outside the store is ever opened, and nothing that could block."""
     d = episodes_dir(root)
+    if d.exists() or d.is_symlink():
+        check_inside(root, d, "the episodes directory")
     inside = d.resolve()
     files = {}
     for p in d.glob("*.npz"):

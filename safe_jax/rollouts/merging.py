@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 import os
 from pathlib import Path
+import shutil
 
 import numpy as np
 
@@ -31,10 +32,19 @@ def merge_stores(
     source file) is resumed by running it again. ``features`` keeps only those features (every other
     per-step array is kept), e.g. to ship a small store. Returns the episodes copied by this call.
     ``dest`` must be a store or not exist yet (:func:`~safe_jax.rollouts.writing.check_store_target`),
-    and only one merge writes it at a time (:mod:`safe_jax.shared.output_lock`)."""
-    check_store_target(Path(dest))
+    and only one merge writes it at a time (:mod:`safe_jax.shared.output_lock`). When the file system fails
+    (a full disk) into a ``dest`` this merge created, that ``dest`` is removed again, so the tree is as before."""
+    dest = Path(dest)
+    check_store_target(dest)
     with output_lock.holding(dest):
-        return _merge(sources, Path(dest), features)
+        created = not dest.exists()
+        try:
+            return _merge(sources, dest, features)
+        except (OSError, StoreError) as e:
+            file_system = isinstance(e, OSError) or isinstance(e.__cause__, OSError)  # the writer's, wrapped
+            if file_system and created and dest.is_dir() and not dest.is_symlink():
+                shutil.rmtree(dest, ignore_errors=True)  # all of it written by this call, under its lock
+            raise
 
 
 def _merge(sources: Sequence[str | os.PathLike], dest: Path, features: Sequence[str] | None) -> int:

@@ -25,6 +25,7 @@ from safe_jax.rollouts.layout import (
     SCHEMA_VERSION,
     StoreError,
     check_id,
+    check_inside,
     episode_files,
     feature_names,
     valid_key,
@@ -47,15 +48,19 @@ IDENTITY_FIELDS = ("task_id", "episode_index", "success")
 NUMERIC_KINDS = "biuf"  # bool, integers, real floats: no complex, strings, objects or dates in an episode
 
 
+TORN = object()
+"""what :func:`parse_json` returns for text that does not parse (a line torn by a killed writer)"""
+
+
 def parse_json(text: str, where: str):
-    """``text`` as JSON, or None when it does not parse (a torn line); nesting beyond
+    """``text`` as JSON, or :data:`TORN` when it does not parse (a torn line); nesting beyond
     :data:`MAX_JSON_DEPTH` or a number Python refuses (a 5000-digit integer) is a StoreError."""
     if (depth := nesting_depth(text)) > MAX_JSON_DEPTH:
         raise StoreError(f"{where}: JSON nested {depth} levels deep (at most {MAX_JSON_DEPTH}); refusing to parse it")
     try:
         return json.loads(text)
     except json.JSONDecodeError:
-        return None
+        return TORN
     except ValueError as e:
         raise StoreError(f"{where}: {e}") from None
 
@@ -101,6 +106,7 @@ def read_manifest(root: str | os.PathLike) -> list[dict]:
     manifest = root / MANIFEST
     by_key: dict[str, dict] = {}
     if manifest.exists() or manifest.is_symlink():
+        check_inside(root, manifest, "the manifest")
         by_key = _manifest_lines(manifest, files)
     for key in list(by_key):
         if key not in files:
@@ -128,7 +134,7 @@ def _manifest_lines(manifest: Path, files: Mapping[str, Path]) -> dict[str, dict
         except UnicodeDecodeError as e:
             raise StoreError(f"{where} is not UTF-8 text (byte {e.start}: {e.reason})") from None
         rec = parse_json(line, where)
-        if rec is None:
+        if rec is TORN:
             continue  # a torn line from a killed writer; the file scan recovers it
         rec = _check_record(rec, where)
         key = rec["key"]
@@ -230,7 +236,7 @@ def _read_open_episode(f, path: Path, num_steps: int | None) -> tuple[dict, dict
             meta = raw
             if raw.dtype.kind == "U" and raw.ndim == 0:
                 meta = parse_json(str(raw), f"{where}: '__meta__'")
-                if meta is None:
+                if meta is TORN:
                     raise StoreError(f"{where}: '__meta__' is not valid JSON")
             if not isinstance(meta, dict):
                 raise StoreError(f"{where}: '__meta__' must hold a JSON object, got {type(meta).__name__}")

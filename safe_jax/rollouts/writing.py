@@ -96,7 +96,7 @@ class RolloutWriter:
         payload["__meta__"] = np.array(meta_json)
         path = self.root / EPISODE_DIR / f"{key}.npz"
         try:
-            atomic.write_bytes(path, lambda f: np.savez_compressed(f, **payload))
+            atomic.write_npz(path, payload, compressed=True)
             with open(self.root / MANIFEST, "a", encoding="utf-8") as f:
                 f.write(meta_json + "\n")
                 f.flush()

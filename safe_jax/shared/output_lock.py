@@ -52,8 +52,11 @@ def _create(lock: Path) -> bool:
         return False
     try:
         os.write(fd, f"{os.getpid()}\n".encode("ascii"))
-    finally:
+    except OSError:
         os.close(fd)
+        lock.unlink()  # an empty lock (a full disk) would name no process and block every later run
+        raise
+    os.close(fd)
     return True
 
 
