@@ -294,7 +294,7 @@ def run_rollouts(args: Rollouts) -> int:
         policy = _policy.load_feature_policy(args.policy, features=args.features, seed=args.policy_seed,
                                              detector=args.detector, num_samples=args.num_samples,
                                              sample_temperature=args.sample_temperature)
-    except SafeJaxError:  # TrainError (a bad --policy), CheckpointError (a bad --detector)
+    except SafeJaxError:  # OrganismCheckpointError (a bad --policy), CheckpointError (a bad --detector)
         raise
     except ValueError as e:  # openpi_hooks.models.features: a --features name the model cannot emit
         raise ConfigError(str(e)) from e

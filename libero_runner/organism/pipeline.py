@@ -273,7 +273,8 @@ def status_markdown(states: Sequence[StageState]) -> str:
         lines.append(f"| {s.stage.name} | {s.state} | {wall} | {load} | {made} |")
     nxt = next_pending(states)
     if nxt is None:
-        lines.append("\nevery stage is done" if all(s.state == "done" for s in states) else "")
+        lines.append("\nevery stage is done" if all(s.state == "done" for s in states)
+                     else "\nno stage can run now: each one left needs a stage that is not done")
     else:
         measured = [s for s in states if s.stage.name.split(":")[0] == nxt.name.split(":")[0] and s.wall_s]
         cost = (f"{measured[0].wall_s / 60:.0f} min, as {measured[0].stage.name} measured" if measured
@@ -343,4 +344,6 @@ def main(argv: Sequence[str]) -> int:
         run_named(args)
     if args.status or not args.run:
         print(status_markdown(_states(args)))
+        if (pid := output_lock.live_holder(args.cache / "pipeline")) is not None:
+            print(f"a stage is running now (pid {pid}); its outputs above are partial until it finishes")
     return 0

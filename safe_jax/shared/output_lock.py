@@ -45,6 +45,12 @@ def _holder(lock: Path) -> int | None:
     return int(text) if text.isdigit() else None
 
 
+def live_holder(target: str | os.PathLike) -> int | None:
+    """The pid of the live process that holds ``target``'s lock, or None (no lock, or a stale one)."""
+    pid = _holder(lock_path(target))
+    return pid if pid is not None and _pid_alive(pid) else None
+
+
 def _create(lock: Path) -> bool:
     try:
         fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
