@@ -1,0 +1,112 @@
+"""The deployment-drift alarm: conformal p-values as a loop computes them, a martingale whose false-alarm rate on
+exchangeable streams stays at most δ however long they run, an alarm on a planted shift, a change-point
+procedure whose mean grows as n, and the label-free success rate on hand-computed counts."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import integrate
+
+from safe_jax.method import drift
+
+
+def _pvalues_loop(ref, z, theta):
+    out, seen = [], list(ref)
+    for zn, th in zip(z, theta, strict=True):
+        above = sum(v > zn for v in seen)
+        ties = sum(v == zn for v in seen) + 1
+        out.append((above + th * ties) / (len(seen) + 1))
+        seen.append(zn)
+    return np.array(out)
+
+
+def test_pvalues_are_the_online_conformal_rank_with_ties_smoothed():
+    ref = np.array([0.1, 0.5, 0.5, 0.9], np.float32)
+    z = np.array([0.5, 2.0, -1.0, 0.5], np.float32)
+    key = jax.random.key(3)
+    theta = np.asarray(jax.random.uniform(key, z.shape))
+    got = np.asarray(drift.conformal_pvalues(ref, z, key))
+    np.testing.assert_allclose(got, _pvalues_loop(ref, z, theta), rtol=1e-6)
+    # by hand: 2.0 is above all 5 before it -> only its own tie: θ / 6; -1.0 is below all 6 -> (6 + θ) / 7
+    np.testing.assert_allclose(got[1:3], [theta[1] / 6, (6 + theta[2]) / 7], rtol=1e-6)
+
+
+def test_the_power_mixture_is_the_integral_over_epsilon():
+    p = np.array([0.3, 0.02, 0.5, 0.1])
+    for n in range(1, len(p) + 1):
+        exact, _ = integrate.quad(lambda e, n=n: np.prod(e * p[:n] ** (e - 1)), 0, 1)
+        assert float(drift.power_mixture(jnp.asarray(p, jnp.float32))[n - 1]) == pytest.approx(math.log(exact),
+                                                                                                abs=2e-3)
+    # a calibrator: ∫_x^1 f = 1 − (x − 1) / ln x, which tends to 1 (the rest of the mass sits below x, in log scale)
+    x = 1e-8
+    mass, _ = integrate.quad(lambda u: math.exp(float(drift.mixture_calibrator_log(math.exp(-u))) - u),
+                             0, -math.log(x), limit=200)
+    assert mass == pytest.approx(1 - (x - 1) / math.log(x), abs=5e-4)  # float32's log1p near p = 1
+
+
+def _streams(key, n_streams, n_ref, n_dep, shift=0.0, change_at=None):
+    k1, k2 = jax.random.split(key)
+    ref = jax.random.normal(k1, (n_streams, n_ref))
+    dep = jax.random.normal(k2, (n_streams, n_dep))
+    start = 0 if change_at is None else change_at
+    return ref, dep.at[:, start:].add(shift)
+
+
+@pytest.mark.parametrize("delta", [0.01, 0.05])
+def test_exchangeable_streams_alarm_at_most_delta_however_long(delta):
+    n = 4000
+    ref, dep = _streams(jax.random.key(0), n, 30, 300)
+    keys = jax.random.split(jax.random.key(1), n)
+    p = jax.vmap(drift.conformal_pvalues)(ref, dep, keys)
+    assert abs(float(p.mean()) - 0.5) < 0.01  # uniform under exchangeability
+    alarmed = np.asarray(drift.first_crossing(drift.power_mixture(p), 1.0 / delta)) >= 0
+    k = int(alarmed.sum())
+    # the share that ever alarms is at most δ within its binomial 99 % interval (normal approximation)
+    assert k / n <= delta + 2.58 * math.sqrt(delta * (1 - delta) / n), (k, n)
+
+
+def test_a_planted_shift_is_found_early():
+    n = 200
+    ref, dep = _streams(jax.random.key(5), n, 30, 200, shift=1.5)
+    p = jax.vmap(drift.conformal_pvalues)(ref, dep, jax.random.split(jax.random.key(6), n))
+    first = np.asarray(drift.first_crossing(drift.power_mixture(p), 100.0))
+    assert (first >= 0).mean() > 0.95 and np.median(first[first >= 0]) < 40
+
+
+def test_shiryaev_roberts_alarms_when_healthy_no_more_often_than_n_over_a():
+    # R_n is a non-negative submartingale with E[R_n] = n, so P(max_{k≤n} R_k ≥ A) ≤ n / A (Doob)
+    n, length, level = 4000, 50, 500.0
+    ref, dep = _streams(jax.random.key(7), n, 30, length)
+    p = jax.vmap(drift.conformal_pvalues)(ref, dep, jax.random.split(jax.random.key(8), n))
+    share = float((np.asarray(drift.first_crossing(drift.shiryaev_roberts(p), level)) >= 0).mean())
+    bound = length / level
+    assert share <= bound + 2.58 * math.sqrt(bound * (1 - bound) / n), share
+
+
+def test_shiryaev_roberts_alarms_soon_after_a_change():
+    # a deployment healthy for 150 episodes, then shifted: the alarm comes after the change, within a few dozen
+    ref, dep = _streams(jax.random.key(9), 200, 30, 300, shift=2.0, change_at=150)
+    p = jax.vmap(drift.conformal_pvalues)(ref, dep, jax.random.split(jax.random.key(10), 200))
+    first = np.asarray(drift.first_crossing(drift.shiryaev_roberts(p), 1000.0))
+    after = first[first >= 150] - 150
+    assert (first >= 150).mean() > 0.8 and np.median(after) < 30
+
+
+def test_the_success_rate_inverts_the_flag_rate_through_the_calibrated_rates():
+    # TPR 0.9, FPR 0.1, half the deployment flagged: (0.9 - 0.5) / (0.9 - 0.1) = 0.5
+    sr = drift.success_rate_estimate(500, 1000, 900, 1000, 100, 1000)
+    assert sr.undefined is None and sr.estimate == pytest.approx(0.5)
+    assert sr.low < 0.5 < sr.high and sr.high - sr.low < 0.2
+    small = drift.success_rate_estimate(25, 50, 45, 50, 5, 50)
+    assert small.estimate == pytest.approx(0.5)
+    assert small.high - small.low > sr.high - sr.low  # fewer calibration rollouts, a wider interval
+    # ten of each cannot tell TPR 0.9 from FPR 0.1 with 95 % confidence: no interval, and it says why
+    assert "overlap" in drift.success_rate_estimate(5, 10, 9, 10, 1, 10).undefined
+    none = drift.success_rate_estimate(5, 10, 6, 10, 5, 10)
+    assert none.undefined is not None and "overlap" in none.undefined and math.isnan(none.low)
+    assert drift.success_rate_estimate(0, 0, 1, 1, 0, 1).undefined is not None
