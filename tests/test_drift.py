@@ -110,3 +110,30 @@ def test_the_success_rate_inverts_the_flag_rate_through_the_calibrated_rates():
     none = drift.success_rate_estimate(5, 10, 6, 10, 5, 10)
     assert none.undefined is not None and "overlap" in none.undefined and math.isnan(none.low)
     assert drift.success_rate_estimate(0, 0, 1, 1, 0, 1).undefined is not None
+
+
+def test_alarm_rates_over_orderings_hold_delta_on_in_distribution_episodes_and_time_a_shift():
+    from safe_jax.evaluation import drift_audit
+
+    rng = np.random.default_rng(0)
+    ref, same = rng.normal(size=60), rng.normal(size=150)
+    healthy = drift_audit.alarm_rates(ref, same, deltas=(0.01, 0.05), num_orderings=2000, seed=1)
+    for delta, share in zip(healthy.deltas, healthy.share, strict=True):
+        assert share <= delta + 2.58 * math.sqrt(delta * (1 - delta) / 2000), (delta, share)
+    shifted = drift_audit.alarm_rates(ref, rng.normal(size=150) + 1.5, deltas=(0.01,), num_orderings=200, seed=2)
+    assert shifted.share[0] > 0.95
+    median, q25, q75 = shifted.delay(0)
+    assert 1 <= q25 <= median <= q75 < 60
+
+
+def test_the_naive_windowed_test_alarms_by_hand_and_more_often_the_longer_it_runs():
+    from safe_jax.evaluation import drift_audit
+
+    # Binomial(5, 0.1): P(X >= 2) = 0.081 > 0.05 >= P(X >= 3) = 0.0086, so 3 flags in a window of 5 alarm
+    flags = np.array([[0, 1, 1, 1, 0, 0], [1, 1, 0, 0, 0, 1], [0, 0, 0, 0, 1, 1]], bool)
+    np.testing.assert_array_equal(drift_audit.windowed_binomial_alarms(flags, 0.1, window=5), [4, -1, -1])
+    rng = np.random.default_rng(3)
+    healthy = rng.random((2000, 800)) < 0.1  # in distribution: every episode flags with the calibrated rate
+    share = [float((drift_audit.windowed_binomial_alarms(healthy[:, :n], 0.1, window=20) >= 0).mean())
+             for n in (20, 100, 800)]
+    assert share[0] <= 0.05 and share[0] < share[1] < share[2] and share[2] > 0.5, share
