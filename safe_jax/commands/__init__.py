@@ -70,6 +70,8 @@ DEMO = Command("demo", "train, calibrate and evaluate SAFE on the embedded defau
 BASELINES = Command("baselines", "every Table 1 baseline on a rollout store, as a report",
                     "safe_jax.commands.baselines:main")
 MERGE = Command("merge", "join disjoint rollout stores (e.g. shards) into one", "safe_jax.commands.merge:main")
+AUDIT = Command("audit", "is a deployment still the calibrated one? the drift alarm and the label-free success rate",
+                "safe_jax.commands.audit:main")
 ONLINE = Command("online", "replay a store as deployment streams: static vs online CP calibration",
                  "safe_jax.commands.online:main")
 VIEW = Command("view", "stored rollouts as a Rerun recording: score vs the CP band, first flag, outcome, camera frames",
@@ -80,4 +82,4 @@ IMPORT_LEROBOT = Command("import-lerobot", "a LeRobot dataset (e.g. one `export`
                          "safe_jax.commands.import_lerobot:main", requires=("pyarrow", "imageio", "imageio_ffmpeg"),
                          extra="lerobot")
 
-CORE = (TRAIN, CALIBRATE, EVALUATE, DEMO, BASELINES, MERGE, ONLINE)
+CORE = (TRAIN, CALIBRATE, EVALUATE, DEMO, BASELINES, MERGE, ONLINE, AUDIT)

@@ -103,7 +103,7 @@ def shiryaev_roberts(p: PValues) -> LogPath:
     return jnp.moveaxis(path, 0, -1)
 
 
-def first_crossing(log_path: LogPath, level: float) -> Array:
+def first_crossing(log_path: Float[ArrayLike, "*b n"], level: float) -> Array:
     """Index of the first n with ``path_n ≥ level`` (``log_path`` is a log), or -1 if never (last axis: time)."""
     hit = jnp.asarray(log_path) >= math.log(level)
     return jnp.where(hit.any(-1), jnp.argmax(hit, axis=-1), -1)

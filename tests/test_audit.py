@@ -1,0 +1,65 @@
+"""``safe-jax audit`` on a planted store: a deployment of the detector's own task distribution raises no alarm,
+a deployment that has turned into failures does, and the label-free success rate lands near the true one;
+a band-relative statistic without a reference the band never saw is refused in one line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from safe_jax.commands import main as cli
+from safe_jax.rollouts import store as S
+from safe_jax.rollouts import synthetic
+
+FAST = ["--epochs", "40", "--lrs", "1e-3", "--l2s", "1e-2"]
+
+
+@pytest.fixture(scope="module")
+def planted(tmp_path_factory):
+    root = tmp_path_factory.mktemp("audit")
+    base = root / "base"
+    synthetic.write_store(base, synthetic.SyntheticConfig(episodes_per_task=20, dim=8, min_task_len=8,
+                                                          max_task_len=12, signal=2.0))
+    assert cli.entry(["train", "--store", str(base), "--out", str(root / "det"), *FAST]) == 0
+    # a deployment whose episodes all fail: every failure of the base store, as a store of its own
+    w = S.RolloutWriter(root / "failing")
+    for rec in S.read_manifest(base):
+        if not rec["success"]:
+            meta, arrays = S.read_episode(S.episode_path(base, rec["key"]))
+            w.write_episode(meta, arrays)
+    return root
+
+
+def _audit(root, store, out, *extra):
+    assert cli.entry(["audit", "--detector", str(root / "det"), "--store", str(store), "--out", str(out),
+                      "--orderings", "200", *extra]) == 0
+    return json.loads((out / "audit.json").read_text())
+
+
+def test_a_deployment_turned_to_failures_alarms_and_its_success_rate_is_estimated(planted, tmp_path):
+    res = _audit(planted, planted / "failing", tmp_path / "a")
+    n = res["stream"]["episodes"]
+    assert n == len(S.read_manifest(planted / "failing")) and len(res["martingale"]["log_path"]) == n
+    assert res["martingale"]["first_alarm"]["0.05"] is not None
+    assert res["orderings"]["share_alarmed"][1] > 0.9  # δ = 0.05, over 200 orderings
+    sr = res["success_rate"]
+    assert sr["true"] == 0.0 and sr["low"] <= 0.15 and sr["estimate"] <= 0.15
+    assert (tmp_path / "a" / "audit.png").stat().st_size > 0
+
+
+def test_the_detectors_own_unseen_tasks_are_audited_against_its_eval_seen_episodes(planted, tmp_path):
+    res = _audit(planted, planted / "base", tmp_path / "b")
+    assert res["reference"]["episodes"] > 0 and res["stream"]["episodes"] > 0
+    sr = res["success_rate"]
+    assert sr["undefined"] is not None or sr["low"] <= sr["true"] + 0.25  # near the truth, or says why not
+    assert np.isfinite(res["martingale"]["log_path"]).all()
+
+
+def test_a_band_relative_statistic_needs_a_reference_the_band_never_saw(planted, tmp_path, capsys):
+    rc = cli.entry(["audit", "--detector", str(planted / "det"), "--store", str(planted / "base"),
+                    "--out", str(tmp_path / "c"), "--statistic", "margin"])
+    err = capsys.readouterr().err
+    assert rc != 0 and "needs --reference-store" in err and "Traceback" not in err
+    assert not (tmp_path / "c").exists()
