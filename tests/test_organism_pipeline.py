@@ -140,6 +140,7 @@ def test_every_command_of_the_real_chain_parses(tmp_path):
             parsed = tyro.cli(config, args=list(args))
             if argv[:2] == ("organism", "rollouts"):
                 assert parsed.num_samples == P.NUM_SAMPLES and parsed.features
+                assert parsed.sample_temperature == (0.5 if "pi0_fast" in stage.name else 1.0)
     fast = next(s for s in chain if s.name == "bc:pi0_fast")
     train = tyro.cli(_config_of(fast.commands[0])[0], args=list(fast.commands[0][2:]))
     assert train.model.kind == "pi0_fast" and train.model.action_dim == 7

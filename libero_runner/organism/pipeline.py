@@ -38,6 +38,8 @@ SUITES = (("libero_object", "0-9", "20-39"), ("libero_object_swap", "0-9", "0-3"
           ("libero_object_temp_x0.3", "0-9", "0-3"), ("libero_object_lan", "0-9", "0-3"),
           ("libero_object_with_mug", "0-9", "0-3"))
 NUM_SAMPLES = 10  # K action samples per call, for the sample-consistency rows
+# π0-FAST's K samples at the SAFE authors' decoding temperature (its executed chunk stays greedy)
+ROLLOUT_ARGS = {"pi0": (), "pi05": (), "pi0_fast": ("--sample-temperature", "0.5")}
 # Per kind: the training options beyond the π0 default, and the features its rollouts record (the paper's
 # preset search space; π0.5 has no preset, so it gets π0's aggregations of its own source).
 TRAIN_ARGS = {"pi0": (), "pi05": ("--kind", "pi05"),
@@ -101,7 +103,8 @@ def stages(cache: Path, products: Path) -> list[Stage]:
             out.append(Stage(f"rollouts:{kind}:{suite}", (
                 ("organism", "rollouts", "--policy", str(compact), "--out", str(cache / "rollouts" / kind / suite),
                  "--suite", suite, "--tasks", tasks, "--episodes", episodes, "--num-samples", str(NUM_SAMPLES),
-                 "--quiet", "--features", *FEATURES[kind], "--log", str(logs / f"rollouts_{kind}_{suite}.log")),),
+                 *ROLLOUT_ARGS[kind], "--quiet", "--features", *FEATURES[kind],
+                 "--log", str(logs / f"rollouts_{kind}_{suite}.log")),),
                 inputs=(compact,), cache=(cache / "rollouts" / kind / suite,),
                 products=(logs / f"rollouts_{kind}_{suite}.log",)))
         shards = [cache / "rollouts" / kind / suite for suite, _, _ in SUITES]
