@@ -129,8 +129,9 @@ def bench_model(kind: Kind, args: Args, progress=None) -> dict:
     from openpi.policies import policy as _policy
 
     from openpi_hooks.models import features as hook_features
-    from openpi_hooks.models import jax_cache, pi0_fast_features, pi0_features, tiny
+    from openpi_hooks.models import jax_cache, pi0_fast_features, pi0_features
     from openpi_hooks.serving.policy import MonitoredPolicy
+    from openpi_hooks.small_models import tiny
     from safe_jax.method.monitor import Monitor
 
     t0 = time.perf_counter()

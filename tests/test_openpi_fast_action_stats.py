@@ -12,8 +12,9 @@ import flax.nnx as nnx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from openpi_hooks.models import fast_token_stats, pi0_fast_features, tiny  # noqa: E402
+from openpi_hooks.models import fast_token_stats, pi0_fast_features  # noqa: E402
 from openpi_hooks.serving.policy import MonitoredPolicy  # noqa: E402
+from openpi_hooks.small_models import tiny  # noqa: E402
 
 pytestmark = pytest.mark.openpi
 

@@ -14,7 +14,8 @@ import jax  # noqa: E402
 from openpi.shared import nnx_utils  # noqa: E402
 
 from openpi_hooks.models import features as hook_features  # noqa: E402
-from openpi_hooks.models import pi0_fast_features, tiny  # noqa: E402
+from openpi_hooks.models import pi0_fast_features  # noqa: E402
+from openpi_hooks.small_models import tiny  # noqa: E402
 
 pytestmark = pytest.mark.openpi
 

@@ -12,8 +12,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from openpi.shared import nnx_utils  # noqa: E402
 
-from openpi_hooks.models import fast_token_stats, guards, pi0_fast_features, pi0_features, tiny  # noqa: E402
+from openpi_hooks.models import fast_token_stats, guards, pi0_fast_features, pi0_features  # noqa: E402
 from openpi_hooks.models import features as hook_features  # noqa: E402
+from openpi_hooks.small_models import tiny  # noqa: E402
 
 pytestmark = pytest.mark.openpi
 
