@@ -108,6 +108,9 @@ def test_one_stage_runs_at_a_time(tmp_path):
             pass
     finally:
         holder.kill()
+    # a stage that fails under the lock is its own error, not "another stage is running"
+    with pytest.raises(P.PipelineError, match="^bc:x failed$"), P.one_stage_at_a_time(tmp_path / "free"):
+        raise P.PipelineError("bc:x failed")
 
 
 def _config_of(argv: tuple[str, ...]):

@@ -29,7 +29,7 @@ import time
 
 from safe_jax.evaluation import presets
 from safe_jax.shared import atomic, output_lock
-from safe_jax.shared.errors import ConfigError, SafeJaxError
+from safe_jax.shared.errors import ConfigError, OutputBusyError, SafeJaxError
 
 KINDS = ("pi0", "pi05", "pi0_fast")
 SEEN, UNSEEN = "0-6", "7-9"
@@ -241,11 +241,12 @@ def run_stage(stage: Stage, products: Path, *, all_stages: Sequence[Stage], log=
 @contextlib.contextmanager
 def one_stage_at_a_time(cache: Path):
     cache.mkdir(parents=True, exist_ok=True)
-    try:
-        with output_lock.holding(cache / "pipeline"):
-            yield
-    except SafeJaxError as e:
-        raise PipelineError(f"another pipeline stage is running on {cache} ({e})") from None
+    with contextlib.ExitStack() as stack:
+        try:
+            stack.enter_context(output_lock.holding(cache / "pipeline"))
+        except OutputBusyError as e:  # only the lock's own refusal: a stage's failure stays its own error
+            raise PipelineError(f"another pipeline stage is running on {cache} ({e})") from None
+        yield
 
 
 def next_pending(states: Sequence[StageState]) -> Stage | None:
