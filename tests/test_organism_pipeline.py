@@ -92,7 +92,7 @@ def test_a_failed_command_is_one_error_and_leaves_the_stage_not_done(tmp_path):
         P.run_stage(bad, products, all_stages=[bad], log=lambda _: None)
     rec = P.read_record(products, bad)
     assert rec["runs"][0]["rc"] == 1 and "products" not in rec
-    assert P.state_of(bad, products).state != "done"
+    assert P.state_of(bad, products).state == "started"  # its runs are kept; it resumes when rerun
 
 
 def test_one_stage_runs_at_a_time(tmp_path):

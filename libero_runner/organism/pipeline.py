@@ -165,9 +165,9 @@ class StageState:
 
 def state_of(stage: Stage, products: Path, *, check_digests: bool = True) -> StageState:
     rec = read_record(products, stage)
-    if rec is None:
-        started = any(p.exists() for p in (*stage.cache, *stage.products))
-        return StageState(stage, "started" if started else "pending", None)
+    if rec is None or "products" not in rec:  # no run yet, or only runs that stopped before the end
+        started = rec is not None or any(p.exists() for p in (*stage.cache, *stage.products))
+        return StageState(stage, "started" if started else "pending", rec)
     recorded = rec.get("products", {})
     for p in stage.products:
         if not p.exists() or (check_digests and recorded.get(str(p)) != digest(p)):
