@@ -28,7 +28,7 @@ import tyro
 from safe_jax.commands.output_targets import check_report_dir
 from safe_jax.evaluation import drift_audit, evaluate, splits
 from safe_jax.method import checkpoint, conformal, drift
-from safe_jax.rollouts.store import RolloutBatch, StoreError, load_rollouts
+from safe_jax.rollouts.store import RolloutBatch, StoreError
 from safe_jax.shared import atomic, checks
 from safe_jax.shared.errors import ConfigError
 from safe_jax.shared.json_types import to_json_types
@@ -62,13 +62,6 @@ class Audit:
                               "calibrated its band, so their margins are not exchangeable with new episodes'")
 
 
-def _checked(det, path: Path) -> RolloutBatch:
-    batch = load_rollouts(path, det.feature_name)
-    if batch.dim != det.feature_dim:
-        raise checkpoint.CheckpointError(f"{path}: store feature dim {batch.dim} != detector's {det.feature_dim}")
-    return batch
-
-
 def _statistic(a: Audit, det, batch: RolloutBatch, rows: np.ndarray, band: np.ndarray):
     """Per episode of ``rows``: the statistic, whether the monitor flagged it under the band, its label."""
     sub = batch.subset(rows)
@@ -88,18 +81,18 @@ def run(a: Audit) -> dict:
     band = det.bands[conformal.calibrated_alpha(det.alphas, alpha, name="--alpha")]
     home = det.meta.get("store")
     if a.reference_store is not None:
-        ref_batch = _checked(det, a.reference_store)
+        ref_batch = checkpoint.rollouts_for(det, a.reference_store)
         ref_rows = np.arange(ref_batch.num)
     else:
         if home is None or not Path(home).exists():
             raise ConfigError(f"{a.detector} does not name a store it was trained on that exists here ({home}); "
                               "pass --reference-store")
-        ref_batch = _checked(det, Path(home))
+        ref_batch = checkpoint.rollouts_for(det, home)
         split = splits.recorded_split(ref_batch.task_ids, det.meta.get("split"))
         if split is None:
             raise checkpoint.CheckpointError(f"{a.detector}: no task split recorded (use safe-jax train)")
         ref_rows = split.eval_seen
-    batch = _checked(det, a.store)
+    batch = checkpoint.rollouts_for(det, a.store)
     stream_rows = np.arange(batch.num)
     if home is not None and Path(a.store).resolve() == Path(home).resolve():  # its own store: the unseen tasks
         split = splits.recorded_split(batch.task_ids, det.meta.get("split"))

@@ -13,7 +13,7 @@ import tyro
 from safe_jax.evaluation import evaluate, splits
 from safe_jax.evaluation.protocol_config import DEFAULT_ALPHAS
 from safe_jax.method import checkpoint, conformal
-from safe_jax.rollouts.store import StoreError, load_rollouts
+from safe_jax.rollouts.store import StoreError
 from safe_jax.shared import checks
 
 
@@ -40,9 +40,7 @@ def run(a: Calibrate) -> Path:
     alpha = a.alpha if a.alpha is not None else det.alpha
     if a.alpha is not None:  # before any scoring: the grid the bands are recomputed on is the checkpoint's
         conformal.calibrated_alpha(alphas, a.alpha)
-    batch = load_rollouts(a.store, det.feature_name)
-    if batch.dim != det.feature_dim:
-        raise checkpoint.CheckpointError(f"store feature dim {batch.dim} != detector's {det.feature_dim}")
+    batch = checkpoint.rollouts_for(det, a.store)
     if a.all_successes:
         rows = np.flatnonzero(batch.labels == 0)
     else:

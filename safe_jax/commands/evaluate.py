@@ -165,9 +165,7 @@ def load_shifted(base_store: Path, stores: Sequence[Path], base: dict, extras: S
 
 def _evaluate_checkpoint(a: Evaluate) -> dict:
     det = checkpoint.load_detector(a.detector)
-    batch = load_rollouts(a.store, det.feature_name)
-    if batch.dim != det.feature_dim:
-        raise checkpoint.CheckpointError(f"store feature dim {batch.dim} != detector's {det.feature_dim}")
+    batch = checkpoint.rollouts_for(det, a.store)
     parts = {"all": np.arange(batch.num)}
     sp = splits.recorded_split(batch.task_ids, det.meta.get("split")) if str(a.store) == det.meta.get("store") else None
     if sp is not None:

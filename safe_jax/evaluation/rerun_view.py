@@ -32,7 +32,7 @@ import numpy as np
 
 from safe_jax.evaluation import evaluate
 from safe_jax.method import checkpoint, conformal
-from safe_jax.rollouts.store import StoreError, episode_path, load_rollouts, read_episode, read_manifest
+from safe_jax.rollouts.store import StoreError, episode_path, read_episode, read_manifest
 from safe_jax.rollouts.video import episode_frames
 from safe_jax.shared import atomic
 from safe_jax.shared.errors import OutputError
@@ -109,9 +109,7 @@ def traces(store: str | os.PathLike, *, detector: str | os.PathLike | None = Non
 
 def _detector_traces(store: Path, detector: Path, recs: list[dict], alpha: float | None) -> list[EpisodeTrace]:
     det = checkpoint.load_detector(detector)
-    batch = load_rollouts(store, det.feature_name, include_errors=False)
-    if batch.dim != det.feature_dim:
-        raise checkpoint.CheckpointError(f"store feature dim {batch.dim} != detector {detector}'s {det.feature_dim}")
+    batch = checkpoint.rollouts_for(det, store, include_errors=False)
     row_of = {k: i for i, k in enumerate(batch.keys)}
     if missing := [r["key"] for r in recs if r["key"] not in row_of]:
         raise StoreError(f"episode {missing[0]} of {store} ended in an error and has no scores to show")

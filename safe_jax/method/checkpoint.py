@@ -45,6 +45,7 @@ from safe_jax.method.checkpoint_format import (
     validate_meta,
     without_none,
 )
+from safe_jax.rollouts.store import load_rollouts
 from safe_jax.shared import atomic, output_lock
 from safe_jax.shared.json_types import to_json_types
 
@@ -250,6 +251,16 @@ def _save(path: Path, config: det_lib.DetectorConfig, pure: dict, *, feature_nam
 
 
 # ----------------------------------------------------------------------------- loading
+
+
+def rollouts_for(det: LoadedDetector, store: str | os.PathLike, **load_kwargs):
+    """``store``'s rollouts of the feature ``det`` expects (:func:`~safe_jax.rollouts.store.load_rollouts`), or a
+    :class:`CheckpointError` when the store's feature has another dimension than the detector's input."""
+    batch = load_rollouts(store, det.feature_name, **load_kwargs)
+    if batch.dim != det.feature_dim:
+        raise CheckpointError(f"{store}: store feature dim {batch.dim} != detector {det.source or ''}'s "
+                              f"{det.feature_dim}")
+    return batch
 
 
 def load_detector(
