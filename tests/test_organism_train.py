@@ -170,11 +170,14 @@ def assert_compact_answers_as_full(full_dir, out):
 
     C.write_compact(full_dir, out)
     assert C.is_compact(out) and not (out / "checkpoints").exists()
-    full, compact = C.load_policy(full_dir, seed=3), C.load_policy(out, seed=3)
-    for prompt in INSTRUCTIONS.values():
-        a = full.infer(tiny.libero_example(prompt=prompt))["actions"]
-        b = compact.infer(tiny.libero_example(prompt=prompt))["actions"]
-        np.testing.assert_array_equal(a, b)
+    # openpi's own Policy.infer is compiled without JAX's persistent cache here: a sampler loaded from that
+    # cache on XLA:CPU can return other draws (openpi_hooks.models.jax_cache), which would hide what this checks
+    with tiny.persistent_cache_disabled():
+        full, compact = C.load_policy(full_dir, seed=3), C.load_policy(out, seed=3)
+        for prompt in INSTRUCTIONS.values():
+            a = full.infer(tiny.libero_example(prompt=prompt))["actions"]
+            b = compact.infer(tiny.libero_example(prompt=prompt))["actions"]
+            np.testing.assert_array_equal(a, b)
     for x, y in zip(jax.tree.leaves(C.load(full_dir).state), jax.tree.leaves(C.load(out).state), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     return out

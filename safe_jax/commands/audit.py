@@ -50,7 +50,7 @@ class Audit:
     orderings: int = 1000
     seed: int = 0
     alpha: float | None = None
-    """the band's α for the flags (default: the detector's)"""
+    """the band's α for the flags (unset: the detector's)"""
 
     def __post_init__(self):
         for d in self.deltas:
