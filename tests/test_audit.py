@@ -63,3 +63,16 @@ def test_a_band_relative_statistic_needs_a_reference_the_band_never_saw(planted,
     err = capsys.readouterr().err
     assert rc != 0 and "needs --reference-store" in err and "Traceback" not in err
     assert not (tmp_path / "c").exists()
+
+
+def test_the_reference_a_server_watches_against_is_the_audits_own(planted, tmp_path):
+    from safe_jax.method import drift_files, monitor
+
+    res = _audit(planted, planted / "failing", tmp_path / "d")
+    ref = drift_files.load_reference(tmp_path / "d" / drift_files.REFERENCE_NAME)
+    assert len(ref.values) == res["reference"]["episodes"] and ref.statistic == "max_score"
+    c = ref.counts
+    assert c.failures + c.successes == len(ref.values) and 0 < c.tp <= c.failures and c.fp <= c.successes
+    served = monitor.load_monitor(planted / "det")
+    assert ref.detector.mismatch(drift_files.DetectorIdentity.of(served)) is None
+    assert ref.detector.content_sha256 == served.content_sha256 != ""

@@ -1,9 +1,12 @@
 """The deployment-drift alarm: conformal p-values as a loop computes them, a martingale whose false-alarm rate on
 exchangeable streams stays at most δ however long they run, an alarm on a planted shift, a change-point
-procedure whose mean grows as n, and the label-free success rate on hand-computed counts."""
+procedure whose mean grows as n, the one-episode-at-a-time form giving the batch path, its files (a reference
+of another detector and an edited state refused), and the label-free success rate on hand-computed counts."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 
 import jax
@@ -29,7 +32,7 @@ def test_pvalues_are_the_online_conformal_rank_with_ties_smoothed():
     ref = np.array([0.1, 0.5, 0.5, 0.9], np.float32)
     z = np.array([0.5, 2.0, -1.0, 0.5], np.float32)
     key = jax.random.key(3)
-    theta = np.asarray(jax.random.uniform(key, z.shape))
+    theta = np.array([float(jax.random.uniform(jax.random.fold_in(key, i))) for i in range(len(z))])
     got = np.asarray(drift.conformal_pvalues(ref, z, key))
     np.testing.assert_allclose(got, _pvalues_loop(ref, z, theta), rtol=1e-6)
     # by hand: 2.0 is above all 5 before it -> only its own tie: θ / 6; -1.0 is below all 6 -> (6 + θ) / 7
@@ -137,3 +140,65 @@ def test_the_naive_windowed_test_alarms_by_hand_and_more_often_the_longer_it_run
     share = [float((drift_audit.windowed_binomial_alarms(healthy[:, :n], 0.1, window=20) >= 0).mean())
              for n in (20, 100, 800)]
     assert share[0] <= 0.05 and share[0] < share[1] < share[2] and share[2] > 0.5, share
+
+
+def test_one_episode_at_a_time_gives_the_batch_path():
+    rng = np.random.default_rng(11)
+    ref, z = rng.normal(size=25).astype(np.float32), (rng.normal(size=40) + 0.7).astype(np.float32)
+    z[7] = z[3]  # a tie within the stream
+    z[9] = ref[0]  # and one with the reference
+    key = jax.random.key(4)
+    p_batch = np.asarray(drift.conformal_pvalues(ref, z, key))
+    s, p_one, log_m, log_sr = drift.stream_init(), [], [], []
+    assert float(drift.stream_log_martingale(s)) == pytest.approx(0.0, abs=1e-6)  # M_0 = 1
+    for n, zn in enumerate(z):
+        p = drift.pvalue(np.concatenate([ref, z[:n]]), zn, drift.tie_break(key, n))
+        s = drift.stream_update(s, p)
+        p_one.append(float(p))
+        log_m.append(float(drift.stream_log_martingale(s)))
+        log_sr.append(float(s.log_sr))
+    np.testing.assert_array_equal(np.asarray(p_one, np.float32), p_batch)  # the same draws, the same counts
+    np.testing.assert_allclose(log_m, drift.power_mixture(p_batch), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(log_sr, drift.shiryaev_roberts(p_batch), rtol=1e-5, atol=1e-5)
+    assert int(s.n) == len(z)
+
+
+def _reference(**overrides):
+    from safe_jax.method import drift_files as F
+
+    kw = dict(statistic="max_score", values=(0.1, 0.2, 0.3, 0.4),
+              counts=F.CalibrationCounts(tp=1, failures=2, fp=0, successes=2),
+              detector=F.DetectorIdentity(feature="f", alpha=0.1, band=(0.5, 0.6), content_sha256="ab" * 32))
+    return F.DriftReference(**{**kw, **overrides})
+
+
+def test_drift_files_round_trip_and_refuse_what_does_not_fit(tmp_path):
+    from safe_jax.method import drift_files as F
+
+    ref = _reference()
+    F.save_reference(tmp_path / "ref.json", ref)
+    assert F.load_reference(tmp_path / "ref.json") == ref
+    assert ref.detector.mismatch(ref.detector) is None
+    other = dataclasses.replace(ref.detector, band=(0.5, 0.61))
+    assert "band" in ref.detector.mismatch(other)
+    assert "α" in ref.detector.mismatch(dataclasses.replace(ref.detector, alpha=0.2))
+    bad = _reference(counts=F.CalibrationCounts(tp=3, failures=2, fp=0, successes=2))
+    F.save_reference(tmp_path / "bad.json", bad)
+    with pytest.raises(F.DriftFileError, match="do not fit"):
+        F.load_reference(tmp_path / "bad.json")
+    (tmp_path / "junk.json").write_text("{")
+    with pytest.raises(F.DriftFileError, match="not a readable"):
+        F.load_reference(tmp_path / "junk.json")
+    # a state replays to its own path; an edited p-value no longer matches the recorded path: refused
+    ps = [0.01, 0.2, 0.03]
+    _, path = F.replay(ps)
+    eps = tuple(F.Episode(statistic=1.0, flagged=False, p=p, log_martingale=m, log_sr=r)
+                for p, (m, r) in zip(ps, path, strict=True))
+    F.save_state(tmp_path / "state.json", F.DriftState(ref.sha256, 0.01, 0, eps))
+    state, stream = F.load_state(tmp_path / "state.json")
+    assert state.episodes == eps and int(stream.n) == 3
+    edited = json.loads((tmp_path / "state.json").read_text())
+    edited["episodes"][1]["p"] = 0.9
+    (tmp_path / "state.json").write_text(json.dumps(edited))
+    with pytest.raises(F.DriftFileError, match="episode 1"):
+        F.load_state(tmp_path / "state.json")

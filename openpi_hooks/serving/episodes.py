@@ -19,6 +19,7 @@ from __future__ import annotations
 from collections.abc import Callable
 import dataclasses
 import logging
+import math
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -58,6 +59,19 @@ class Session:
     """the current episode's outcome has been reported"""
     last_actions: Any = None
     """with --on-flag halt: the previous reply's actions (the hold action keeps its gripper)"""
+    scored_calls: int = 0
+    """calls of the current episode whose score and threshold were finite"""
+    max_score: float = -math.inf
+    """the current episode's largest score so far (over its scored calls)"""
+    max_margin: float = -math.inf
+    """the current episode's largest score − threshold so far"""
+
+    def scored(self, score, threshold) -> None:
+        """One more scored call of the current episode (float32 arithmetic, as the offline statistics)."""
+        score, threshold = np.float32(score), np.float32(threshold)
+        self.scored_calls += 1
+        self.max_score = max(self.max_score, float(score))
+        self.max_margin = max(self.max_margin, float(score - threshold))
 
 
 class Outcome(NamedTuple):
@@ -92,6 +106,7 @@ def next_episode(session: Session, request: dict, prompt: str | None, arrived: f
         session.episode += 1
         session.flagged = False
         session.reported = False
+        session.scored_calls, session.max_score, session.max_margin = 0, -math.inf, -math.inf
         session.state = init_state() if init_state is not None else None
     session.episode_id = episode_id
     session.prompt = prompt

@@ -38,6 +38,7 @@ from openpi.policies import policy as _policy
 from openpi_hooks.models import features as hook_features
 from openpi_hooks.models import guards
 from openpi_hooks.serving import fused_step
+from openpi_hooks.serving.drift_watch import DriftWatch
 from openpi_hooks.serving.episodes import DEFAULT_EPISODE_IDLE_S, Session, next_episode
 from openpi_hooks.serving.on_flag import Halts, OnFlagConfig, candidate_keys, check_policy, hold_for
 from openpi_hooks.serving.online_band import OnlineBand
@@ -76,10 +77,12 @@ class MonitoredPolicy(_policy.BasePolicy):
         clock: Callable[[], float] = time.monotonic,
         online: OnlineBand | None = None,
         on_flag: OnFlagConfig | None = None,
+        drift: DriftWatch | None = None,
     ):
         """``episode_idle_s``: an idle gap longer than this starts a new episode (None: never);
         ``clock``: the time source of that rule (tests pass a fake one); ``online``: the band state
-        that reported outcomes update (needs a monitor); ``on_flag``: what a flag does (default: report)."""
+        that reported outcomes update (needs a monitor); ``on_flag``: what a flag does (default: report);
+        ``drift``: the deployment-drift alarm each finished episode updates (needs a monitor)."""
         guards.require_attrs(
             policy, ["_model", "_input_transform", "_output_transform", "_sample_kwargs", "_rng", "metadata"],
             "openpi Policy",
@@ -122,6 +125,13 @@ class MonitoredPolicy(_policy.BasePolicy):
         if online is not None and monitor is None:
             raise ValueError("online calibration needs a monitor (a detector)")
         self.online = online
+        if drift is not None and running is None:
+            raise ConfigError("the drift alarm needs a detector that runs on this model"
+                              + (f" ({self.monitor_error})" if self.monitor_error else ""))
+        if drift is not None and online is not None and drift.reference.statistic == "margin":
+            raise ConfigError("a 'margin' drift reference measures scores against the checkpoint's band, which "
+                              "online calibration moves: make the reference with --statistic max_score")
+        self.drift = drift
         self._online_episodes = OnlineEpisodes(online, running, monitor_error=self.monitor_error)
         self._replies = Replies(output_transform=policy._output_transform, monitor=monitor,
                                 monitor_error=self.monitor_error, flag_on_error=flag_on_error)
@@ -176,6 +186,7 @@ class MonitoredPolicy(_policy.BasePolicy):
             wire.META_SAMPLE_TEMPERATURE: self.sample_temperature,
             wire.META_MODEL: self.kind,
             wire.META_ONLINE: self.online.metadata() if self.online is not None else None,
+            wire.META_DRIFT: self.drift is not None,
             wire.META_ON_FLAG: {"mode": self.on_flag.mode, "candidates": self.on_flag.candidates,
                                 "rule": self.on_flag.rule,
                                 "hold": self._halts is not None and self._halts.hold is not None},
@@ -184,8 +195,23 @@ class MonitoredPolicy(_policy.BasePolicy):
     def new_session(self) -> Session:
         return Session()
 
+    def end_session(self, session: Session) -> None:
+        """Its client is gone: its current episode has ended (the server calls this when a connection closes)."""
+        if self.drift is not None:
+            self.drift.finish(session)
+            session.scored_calls = 0  # counted once
+
     def reset(self) -> None:
+        self.end_session(self._default_session)
         self._default_session = Session()
+
+    def status(self) -> dict[str, Any]:
+        """What the server's ``GET /status`` returns: the drift alarm and the online band state (None when off)."""
+        return {"model": self.kind,
+                "detector": public_detector_metadata(self.monitor.metadata()) if self.monitor is not None else None,
+                "detector_error": self.monitor_error,
+                "drift": self.drift.status() if self.drift is not None else None,
+                "online": self.online.metadata() if self.online is not None else None}
 
     def clock(self) -> float:
         """The time source of the idle-gap rule."""
@@ -243,7 +269,11 @@ class MonitoredPolicy(_policy.BasePolicy):
             trial.state = new_state
             metrics = out["monitor"]
             trial.flagged = trial.flagged or bool(metrics["flag"] & metrics["valid"] & metrics["finite"])
+            if metrics["valid"] & metrics["finite"]:
+                trial.scored(metrics["score"], metrics["threshold"])
         self._online_episodes.record(outcome, session, trial)
+        if trial.started_by and self.drift is not None:
+            self.drift.finish(session)  # the episode before this call's (a failed save fails the call)
         trial.last_reply_t = self._clock()
         previous_actions = None if trial.started_by else session.last_actions
         for f in dataclasses.fields(Session):

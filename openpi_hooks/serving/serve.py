@@ -41,6 +41,7 @@ import tyro
 from openpi_hooks.commands import SERVE
 from openpi_hooks.serving import rerun_log
 from openpi_hooks.serving.api_key_file import read_api_key
+from openpi_hooks.serving.drift_watch import DriftWatch
 from openpi_hooks.serving.on_flag import OnFlagConfig, check_options
 from openpi_hooks.serving.online_band import OnlineBand
 from openpi_hooks.serving.recording import RECORD_DIR, has_records, recorder_observer
@@ -150,6 +151,13 @@ class Args:
     if it exists (else started at the checkpoint's band) and saved atomically after every outcome"""
     online_gamma: float | None = None
     """step of the band multiplier per outcome (quantile tracking); default 0.2 for a new state, else the file's"""
+    drift_reference: Path | None = None
+    """deployment-drift alarm: the reference `safe-jax audit --detector` of this detector wrote (reference.json);
+    each finished episode updates an alarm whose false-alarm probability is at most --drift-delta, at GET /status"""
+    drift_state: Path | None = None
+    """the drift alarm's state file: loaded if it exists (a restart continues it), saved after every episode"""
+    drift_delta: float = 0.01
+    """the drift alarm's false-alarm probability: it alarms when its martingale reaches 1/δ"""
     on_monitor_error: Literal["flag", "ignore"] = "flag"
     """what `safe/flag` says when the detector cannot run (NaN feature, mismatched detector)"""
     shutdown_timeout_s: float = 5.0
@@ -192,6 +200,12 @@ class Args:
             raise ConfigError(f"--online-gamma must be > 0, got {self.online_gamma}")
         if self.online_gamma is not None and self.online_state is None:
             raise ConfigError("--online-gamma needs --online-state")
+        checks.alpha(self.drift_delta, name="--drift-delta")
+        if self.drift_reference is not None and self.detector is None:
+            raise ConfigError("--drift-reference needs --detector (its scores are what the alarm watches)")
+        if (self.drift_reference is None) != (self.drift_state is None):
+            raise ConfigError("give --drift-reference and --drift-state together: the state file keeps the alarm "
+                              "across restarts")
         if self.api_key_file is not None:
             if self.api_key is not None:
                 raise ConfigError("give --api-key or --api-key-file, not both")
@@ -274,6 +288,10 @@ def create_policy(args: Args):
     if args.online_state is not None:
         online = OnlineBand.open(args.online_state, monitor, gamma=args.online_gamma)
         logging.info("online calibration: %s", online.metadata())
+    drift = None
+    if args.drift_reference is not None:
+        drift = DriftWatch.open(args.drift_state, args.drift_reference, monitor, delta=args.drift_delta)
+        logging.info("drift alarm: %s", drift.status())
     return MonitoredPolicy(
         create_base_policy(args),
         monitor=monitor,
@@ -285,6 +303,7 @@ def create_policy(args: Args):
         episode_idle_s=args.episode_idle_s or None,
         online=online,
         on_flag=OnFlagConfig(mode=args.on_flag, candidates=args.candidates, rule=args.resample_rule),
+        drift=drift,
     )
 
 

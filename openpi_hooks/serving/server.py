@@ -18,6 +18,8 @@ subclasses, keeping its constructor and ``serve_forever``):
   unexpected failure gets one line naming the exception type — never a traceback or a server path
   (the traceback goes to the server's log);
 - :meth:`add_observer`: callables run after each reply, on their own thread (off the inference path);
+- ``GET /status`` (API key as above): the policy's :meth:`~openpi_hooks.serving.policy.MonitoredPolicy.status`
+  as JSON (the drift alarm, the online band state); a client's closed connection ends its last episode;
 - ``port=0`` binds a free port, readable as :attr:`port` once :attr:`ready` is set;
 - :meth:`drain`: a graceful stop (what ``safe-jax serve`` does on SIGTERM and SIGINT): calls in flight get
   their reply, then every connection is closed with 1001 (going away).
@@ -33,6 +35,7 @@ import hmac
 import http
 import ipaddress
 import itertools
+import json
 import logging
 import threading
 import time
@@ -193,13 +196,18 @@ class MonitoredPolicyServer(_openpi_server.WebsocketPolicyServer):
     # ------------------------------------------------------------------ HTTP, before the handshake
 
     def _process_request(self, connection: _server.ServerConnection, request: _server.Request):
-        if request.path == "/healthz":
+        if request.path == wire.HEALTH_PATH:
             return connection.respond(http.HTTPStatus.OK, "OK\n")
         if self._api_key is not None:
             got = request.headers.get(wire.AUTH_HEADER, "")
             if not hmac.compare_digest(got.encode(), wire.auth_value(self._api_key).encode()):
                 logger.warning("refused %s: missing or wrong API key", connection.remote_address)
                 return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
+        if request.path == wire.STATUS_PATH:
+            response = connection.respond(http.HTTPStatus.OK, json.dumps(self._policy.status(), indent=1) + "\n")
+            del response.headers["Content-Type"]  # (websockets' Headers adds a value on assignment)
+            response.headers["Content-Type"] = "application/json"
+            return response
         return None
 
     # ------------------------------------------------------------------ one connection
@@ -237,6 +245,8 @@ class MonitoredPolicyServer(_openpi_server.WebsocketPolicyServer):
                     break
             except websockets.ConnectionClosed:
                 logger.info("connection %d closed", conn_id)
+                with contextlib.suppress(RuntimeError):  # the pool is shut down: the server is stopping
+                    await loop.run_in_executor(self._infer_pool, self._end_session, session)
                 break
 
     def _answer(self, raw, session: Session, prev_total_time: float | None, arrived: float):
@@ -261,6 +271,13 @@ class MonitoredPolicyServer(_openpi_server.WebsocketPolicyServer):
         if prev_total_time is not None:
             action["server_timing"]["prev_total_ms"] = prev_total_time * 1000
         return msgpack_numpy.Packer().pack(action), (obs, action), latency
+
+    def _end_session(self, session: Session) -> None:
+        """Its client left: the episode it was in has ended (a server that drains cuts episodes, not this)."""
+        try:
+            self._policy.end_session(session)
+        except Exception:  # the connection is gone either way; the log says why its episode was not counted
+            logger.exception("%s: ending its last episode failed", session.name)
 
     def _observe(self, conn_id: int, episode: int, obs: dict, reply: dict, latency: float) -> None:
         if not self._observers:

@@ -10,7 +10,9 @@ on the reference's successes, so a band-relative statistic of those episodes wou
 new ones; ``--statistic margin`` (``max_t s_t − δ_t``) therefore needs ``--reference-store``, a store of
 the calibration deployment's episodes the band never saw. The stream is ``--store``'s episodes in the
 order they finished (the detector's own store: its eval-unseen episodes); ``--orderings`` random orders
-of the same episodes give the share that ever alarm. Writes audit.json and audit.png.
+of the same episodes give the share that ever alarm. Writes audit.json, audit.png and reference.json: the
+reference statistics and calibrated flag counts that ``safe-jax serve --drift-reference`` watches a live
+deployment against.
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ from collections.abc import Sequence
 import dataclasses
 import json
 from pathlib import Path
-from typing import Literal
 
 import jax
 import numpy as np
@@ -27,7 +28,8 @@ import tyro
 
 from safe_jax.commands.output_targets import check_report_dir
 from safe_jax.evaluation import drift_audit, evaluate, splits
-from safe_jax.method import checkpoint, conformal, drift
+from safe_jax.method import checkpoint, conformal, drift, drift_files
+from safe_jax.method.monitor import Monitor
 from safe_jax.rollouts.store import RolloutBatch, StoreError
 from safe_jax.shared import atomic, checks
 from safe_jax.shared.errors import ConfigError
@@ -44,7 +46,7 @@ class Audit:
     out: Path = Path("runs/audit")
     reference_store: Path | None = None
     """the calibration deployment's episodes the band never saw (default: the detector's eval-seen episodes)"""
-    statistic: Literal["max_score", "margin"] = "max_score"
+    statistic: drift.Statistic = "max_score"
     deltas: tuple[float, ...] = (0.01, 0.05)
     """false-alarm levels: the martingale alarms at 1/δ"""
     orderings: int = 1000
@@ -125,11 +127,19 @@ def run(a: Audit) -> dict:
         "success_rate": {**dataclasses.asdict(sr), "true": float(1 - failed.mean()) if len(z) else None},
     }
     atomic.write_text(a.out / "audit.json", json.dumps(to_json_types(out, nan_as_null=True), indent=1))
+    reference = drift_files.DriftReference(
+        statistic=a.statistic, values=tuple(float(np.float32(v)) for v in ref_z),
+        counts=drift_files.CalibrationCounts(tp=int((ref_flag & ref_fail).sum()), failures=int(ref_fail.sum()),
+                                             fp=int((ref_flag & ~ref_fail).sum()), successes=int((~ref_fail).sum())),
+        detector=drift_files.DetectorIdentity.of(Monitor.from_detector(det, alpha=alpha, source=str(a.detector))),
+        source=str(a.reference_store or home))
+    drift_files.save_reference(a.out / drift_files.REFERENCE_NAME, reference)
     _plot(a.out / "audit.png", log_m, log_sr, failed[order], a.deltas, title=f"{a.store}")
     print(f"audit: {len(z)} episodes against {len(ref_z)} reference ones; martingale first alarm "
           f"{first_alarm}; alarmed orderings {dict(zip(map(str, rates.deltas), rates.share, strict=True))}; "
           f"success rate {sr.estimate:.3f} [{sr.low:.3f}, {sr.high:.3f}] (true {out['success_rate']['true']})"
-          + (f" ({sr.undefined})" if sr.undefined else "") + f"; wrote {a.out}/audit.json, audit.png")
+          + (f" ({sr.undefined})" if sr.undefined else "")
+          + f"; wrote {a.out}/audit.json, audit.png and {drift_files.REFERENCE_NAME} (serve --drift-reference)")
     return out
 
 

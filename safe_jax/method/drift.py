@@ -25,17 +25,21 @@ Learning in a Random World*, §7), so any product of calibrators of them is a te
   and the calibrated TPR and FPR, ``SR = (TPR − p̂) / (TPR − FPR)``, with an interval that propagates
   all three counts' uncertainty.
 
-Everything here is pure jnp; the statistics' order is the order the episodes finished in.
+Everything here is pure jnp; the statistics' order is the order the episodes finished in. The batch functions
+(:func:`conformal_pvalues`, :func:`power_mixture`, :func:`shiryaev_roberts`) score a recorded stream at once;
+:class:`Stream` with :func:`pvalue` and :func:`stream_update` adds one finished episode at a time (the server),
+with the same tie-breaking draws (:func:`tie_break`), so both give one path for one stream.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float, Int
 import numpy as np
 
 from safe_jax.shared.array_types import Mask, Scores
@@ -45,6 +49,9 @@ EpisodeValues = Float[ArrayLike, " n"]
 PValues = Float[Array, "*b n"]
 LogPath = Float[Array, "*b n"]
 EPS_GRID = 100  # ε points of the power mixture (midpoints of (0, 1)); the log martingale is exact to ~1e-4 here
+Statistic = Literal["max_score", "margin"]
+"""an episode's label-free statistic: its largest failure score ``max_t s_t``, or its largest ``s_t − δ_t``"""
+STATISTICS: tuple[Statistic, ...] = ("max_score", "margin")
 
 
 def episode_margin(scores: Scores, mask: Mask, band: ArrayLike) -> Float[Array, " n"]:
@@ -61,7 +68,7 @@ def conformal_pvalues(reference: Reference, stream: EpisodeValues, key: jax.Arra
     element of ``stream`` (module docstring); a larger statistic is stranger."""
     ref = jnp.asarray(reference, jnp.float32)
     z = jnp.asarray(stream, jnp.float32)
-    theta = jax.random.uniform(key, z.shape)
+    theta = jax.vmap(lambda i: tie_break(key, i))(jnp.arange(z.shape[0]))
     n = jnp.arange(z.shape[0])
     earlier = n[None, :] < n[:, None]  # [n, j]: j came before n
     above = jnp.sum(ref[None, :] > z[:, None], 1) + jnp.sum(earlier & (z[None, :] > z[:, None]), 1)
@@ -69,16 +76,38 @@ def conformal_pvalues(reference: Reference, stream: EpisodeValues, key: jax.Arra
     return (above + theta * ties) / (ref.shape[0] + n + 1)
 
 
+def tie_break(key: jax.Array, n: int | Int[ArrayLike, ""]) -> Float[Array, ""]:
+    """θ_n ~ U(0, 1), the tie-breaking draw of the stream's n-th episode (0-based): one draw per index, so a
+    stream scored all at once and one episode at a time get the same p-values."""
+    return jax.random.uniform(jax.random.fold_in(key, n))
+
+
+def pvalue(before: Float[ArrayLike, " k"], z: float | Float[ArrayLike, ""], theta: float | Float[ArrayLike, ""]
+           ) -> Float[Array, ""]:
+    """The smoothed conformal p-value of ``z`` against every statistic before it (the reference, then the
+    stream's earlier episodes): the one-episode form of :func:`conformal_pvalues`."""
+    before = jnp.asarray(before, jnp.float32)
+    z = jnp.asarray(z, jnp.float32)
+    above = jnp.sum(before > z)
+    ties = jnp.sum(before == z) + 1
+    return (above + jnp.asarray(theta, jnp.float32) * ties) / (before.shape[0] + 1)
+
+
 def _eps() -> jax.Array:
     return (jnp.arange(EPS_GRID, dtype=jnp.float32) + 0.5) / EPS_GRID
+
+
+def _log_power_bets(p: Float[ArrayLike, "*b"]) -> Float[Array, "*b e"]:
+    """log(ε p^(ε−1)) on the ε grid: each power calibrator's log factor for the p-value ``p``."""
+    eps = _eps()
+    logp = jnp.log(jnp.clip(jnp.asarray(p, jnp.float32), 1e-30, 1.0))
+    return jnp.log(eps) + (eps - 1.0) * logp[..., None]
 
 
 @jax.jit
 def power_mixture(p: PValues) -> LogPath:
     """log M_n of the simple power-mixture martingale over the p-values so far (last axis: time)."""
-    eps = _eps()
-    logp = jnp.log(jnp.clip(jnp.asarray(p, jnp.float32), 1e-30, 1.0))
-    per_eps = jnp.cumsum(jnp.log(eps) + (eps - 1.0) * logp[..., None], axis=-2)  # [..., n, ε]
+    per_eps = jnp.cumsum(_log_power_bets(p), axis=-2)  # [..., n, ε]
     return jax.nn.logsumexp(per_eps, axis=-1) - math.log(EPS_GRID)
 
 
@@ -101,6 +130,32 @@ def shiryaev_roberts(p: PValues) -> LogPath:
     moved = jnp.moveaxis(logf, -1, 0)
     _, path = jax.lax.scan(step, jnp.full(moved.shape[1:], -jnp.inf), moved)
     return jnp.moveaxis(path, 0, -1)
+
+
+class Stream(NamedTuple):
+    """The alarm's state after n episodes, to which :func:`stream_update` adds the next p-value."""
+
+    log_bets: Float[Array, " e"]
+    """per ε of the grid, Σ_k log(ε p_k^(ε−1)) over the p-values so far"""
+    log_sr: Float[Array, ""]
+    """log R_n of :func:`shiryaev_roberts` (−inf before the first episode)"""
+    n: Int[Array, ""]
+
+
+def stream_init() -> Stream:
+    return Stream(jnp.zeros((EPS_GRID,), jnp.float32), jnp.asarray(-jnp.inf, jnp.float32), jnp.zeros((), jnp.int32))
+
+
+@jax.jit
+def stream_update(s: Stream, p: float | Float[ArrayLike, ""]) -> Stream:
+    """The state after one more episode with p-value ``p``: :func:`power_mixture` and :func:`shiryaev_roberts`
+    one step at a time."""
+    return Stream(s.log_bets + _log_power_bets(p), jnp.logaddexp(0.0, s.log_sr) + mixture_calibrator_log(p), s.n + 1)
+
+
+def stream_log_martingale(s: Stream) -> Float[Array, ""]:
+    """log M_n of the state (0 before the first episode: M_0 = 1)."""
+    return jax.nn.logsumexp(s.log_bets) - math.log(EPS_GRID)
 
 
 def first_crossing(log_path: Float[ArrayLike, "*b n"], level: float) -> Array:

@@ -36,6 +36,8 @@ class Monitor:
     alpha: float
     params: Any  # {"detector": nnx.State, "band": f32[T_band]}
     source: str = ""
+    content_sha256: str = ""
+    """the checkpoint's content hash ('' for a detector that was never saved)"""
 
     @property
     def feature_dim(self) -> int:
@@ -85,7 +87,8 @@ class Monitor:
             raise ckpt_lib.CheckpointError("the checkpoint names no alpha; pass one")
         band = jnp.asarray(det.band(alpha), jnp.float32)
         return cls(config=det.config, feature_name=det.feature_name, alpha=float(alpha),
-                   params={"detector": det.params, "band": band}, source=source)
+                   params={"detector": det.params, "band": band}, source=source,
+                   content_sha256=str(det.meta.get("content_sha256", "")))
 
     @classmethod
     def random(cls, feature_name: str, feature_dim: int, kind: det_lib.ModelKind = "mlp", *, seed: int = 0,

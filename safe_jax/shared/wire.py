@@ -134,6 +134,8 @@ META_ON_FLAG = _declare("safe/on_flag", "metadata", "dict", "what the server doe
                         "('report', 'resample', 'halt'), candidates (K of resample, else 0), rule (resample's), hold "
                         "(whether replies carry safe/hold_action once halted)")
 META_MODEL = _declare("safe/model", "metadata", "str", "the model kind: 'pi0', 'pi05' or 'pi0_fast'")
+META_DRIFT = _declare("safe/drift", "metadata", "bool", "the server runs the deployment-drift alarm "
+                      "(--drift-reference); its state is at GET /status")
 
 # ----------------------------------------------------------------------------- LeRobot datasets (safe-jax export)
 
@@ -157,6 +159,11 @@ REQUEST_KEYS = tuple(k.key for k in KEYS if k.direction == "request")
 AUTH_HEADER = "Authorization"
 # Where the server (``--api-key``) and the collector (``--policy.api-key``) read the key by default.
 API_KEY_ENV = "SAFE_JAX_API_KEY"
+
+# ----------------------------------------------------------------------------- HTTP paths (GET, before any handshake)
+
+HEALTH_PATH = "/healthz"  # "OK" while the process serves, whatever the drift alarm says; no API key asked
+STATUS_PATH = "/status"  # JSON: the model, the detector, the drift alarm and the online band state (API key if set)
 
 
 def auth_value(api_key: str) -> str:
