@@ -89,3 +89,19 @@ def test_xla_versions_appends_one_line_per_run_and_tables_them_all(tmp_path, mon
     lines = (tmp_path / "xla_versions.jsonl").read_text().splitlines()
     assert len(lines) == 2 and json.loads(lines[0])["shape"] == [2, 3, 4, 5, 1]
     assert text.count(f"| {jax.__version__} | embedded [2, 3, 4, 5, 1] |") == 2
+
+
+def test_search_halving_benchmark_writes_both_arms_and_their_comparison(tmp_path):
+    from benchmarks import search_halving
+    from safe_jax.rollouts import synthetic
+
+    store = tmp_path / "store"
+    synthetic.write_store(store, synthetic.SyntheticConfig(episodes_per_task=8, dim=6, min_task_len=10,
+                                                           max_task_len=14))
+    res = search_halving.main(search_halving.Args(store=store, preset=None, epochs=9, out=tmp_path / "out",
+                                                  name="sh"))
+    arms = res["models"]["mlp"]  # 3 lr x 3 λ: rungs of 1, 3 and 9 epochs for 9, 3 and 1 configurations
+    assert arms["exhaustive"]["config_epochs"] == 9 * 9 > arms["halving"]["config_epochs"] == 9 + 3 * 2 + 6
+    assert 1 <= arms["compare"]["rank_of_halving_choice"] <= 9
+    data = json.loads((tmp_path / "out" / "sh.json").read_text())
+    assert data["machine"]["cores"] >= 1 and "| mlp | halving |" in (tmp_path / "out" / "sh.md").read_text()

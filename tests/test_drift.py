@@ -166,9 +166,9 @@ def test_one_episode_at_a_time_gives_the_batch_path():
 def _reference(**overrides):
     from safe_jax.method import drift_files as F
 
-    kw = dict(statistic="max_score", values=(0.1, 0.2, 0.3, 0.4),
-              counts=F.CalibrationCounts(tp=1, failures=2, fp=0, successes=2),
-              detector=F.DetectorIdentity(feature="f", alpha=0.1, band=(0.5, 0.6), content_sha256="ab" * 32))
+    kw = {"statistic": "max_score", "values": (0.1, 0.2, 0.3, 0.4),
+          "counts": F.CalibrationCounts(tp=1, failures=2, fp=0, successes=2),
+          "detector": F.DetectorIdentity(feature="f", alpha=0.1, band=(0.5, 0.6), content_sha256="ab" * 32)}
     return F.DriftReference(**{**kw, **overrides})
 
 

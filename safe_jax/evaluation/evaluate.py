@@ -24,14 +24,23 @@ import dataclasses
 import functools
 from pathlib import Path
 from typing import Any
+import warnings
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Float
 import numpy as np
 
-from safe_jax.evaluation import early, metrics, presets, search_units, splits
-from safe_jax.evaluation.protocol_config import ProtocolConfig, SafeGrid, protocol_alphas, train_config_for
+from safe_jax.evaluation import early, halving, metrics, presets, search_units, splits
+from safe_jax.evaluation.grid_fit import (
+    MODEL_NAMES,
+    GridAUCs,
+    GridFit,
+    ProtocolError,
+    fit_grid,
+    fit_unit,
+    task_horizon,
+)
+from safe_jax.evaluation.protocol_config import ProtocolConfig, SafeGrid, protocol_alphas
 from safe_jax.evaluation.results import MethodResult
 from safe_jax.evaluation.seed_results import CPMetrics, GridPoint, SeedResult
 from safe_jax.method import conformal, training
@@ -39,17 +48,8 @@ from safe_jax.method import detectors as det_lib
 from safe_jax.method.detectors import ModelKind
 from safe_jax.rollouts.store import RolloutBatch
 from safe_jax.shared.array_types import GridLosses, PerRollout, Rows, Scores
-from safe_jax.shared.errors import SafeJaxError
 
-# Shapes (jaxtyping; g grid configs); the shared ones are safe_jax.shared.array_types'.
-GridAUCs = Float[np.ndarray, " g"]
-
-MODEL_NAMES: dict[ModelKind, str] = {"mlp": "SAFE-MLP", "lstm": "SAFE-LSTM"}
 SAFE_GROUP = "SAFE (Ours)"  # the row group of the paper's Table 1
-
-
-class ProtocolError(SafeJaxError, ValueError):
-    """The rollouts cannot run the protocol (a split without both outcomes, too few successes to calibrate)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,21 +62,6 @@ class FitResult:
     grid: training.Grid
 
 
-@dataclasses.dataclass(frozen=True)
-class GridFit:
-    """One (feature, split) of the search: every grid config trained, and its eval-seen AUC."""
-
-    feature: str
-    config: det_lib.DetectorConfig
-    trained: training.TrainResult
-    auc_seen: GridAUCs  # -inf where the config diverged (it can never be selected)
-    auc_raw: GridAUCs
-
-
-def _horizon(batch: RolloutBatch) -> PerRollout:
-    return metrics.task_min_lengths(batch.lengths, batch.task_ids)
-
-
 @functools.lru_cache(maxsize=32)
 def _scorer(config: det_lib.DetectorConfig):
     graphdef = det_lib.abstract_graphdef(config)
@@ -87,61 +72,6 @@ def detector_scores(config: det_lib.DetectorConfig, params: Any, batch: RolloutB
     """Offline scores of ``batch``'s ``rows`` (padded like the batch)."""
     rows = np.asarray(rows)
     return np.asarray(_scorer(config)(params, jnp.asarray(batch.features[rows]), jnp.asarray(batch.mask[rows])))
-
-
-def _unit_setup(batch: RolloutBatch, split: splits.Split, kind: ModelKind, pcfg: ProtocolConfig,
-                grid: SafeGrid | None) -> tuple[det_lib.DetectorConfig, training.Grid]:
-    """The detector config and the grid (init seeds offset by the split's seed) of one unit of the search."""
-    cfg = det_lib.DetectorConfig(kind=kind, input_dim=batch.dim, hidden=pcfg.hidden)
-    return cfg, (pcfg.grid if grid is None else grid).grid(seed_offset=split.seed * 1000)
-
-
-def fit_grid(
-    batch: RolloutBatch,
-    split: splits.Split,
-    kind: ModelKind,
-    pcfg: ProtocolConfig,
-    grid: SafeGrid | None = None,
-    *,
-    labels_override: PerRollout | None = None,
-    progress: bool = True,
-) -> GridFit:
-    """Train ``grid`` (default ``pcfg.grid``) on ``split.train`` as one vmapped program; score it on eval-seen."""
-    tr = batch.subset(split.train)
-    labels = tr.labels if labels_override is None else np.asarray(labels_override)
-    if labels.min() == labels.max():
-        kind_missing = "failures" if labels.max() == 0 else "successes"
-        raise ProtocolError(f"split seed {split.seed}: the train set has no {kind_missing}; SAFE needs both")
-    cfg, g = _unit_setup(batch, split, kind, pcfg, grid)
-    res = training.train_grid(cfg, g, tr.features, tr.mask, labels, train_config_for(pcfg, kind), progress=progress,
-                              desc=f"{MODEL_NAMES[kind]} seed {split.seed} ({len(g)} configs)")
-    ev = batch.subset(split.eval_seen)
-    horizon = _horizon(batch)[split.eval_seen]
-    s = training.scores_for_grid(cfg, res.params, ev.features, ev.mask)
-    aucs = np.asarray(
-        jax.vmap(metrics.auc_at_task_horizon, in_axes=(0, None, None, None))(
-            s, jnp.asarray(ev.mask), jnp.asarray(ev.labels), jnp.asarray(horizon)
-        )
-    )
-    # A diverged config (NaN loss) can never be selected.
-    final = res.losses[:, -1]
-    sel = np.where(np.isfinite(final) & np.isfinite(aucs), aucs, -np.inf)
-    return GridFit(str(batch.feature_name), cfg, res, sel, aucs)
-
-
-def fit_unit(batch: RolloutBatch, split: splits.Split, kind: ModelKind, pcfg: ProtocolConfig, grid: SafeGrid,
-             units: search_units.SearchUnits | None, *, progress: bool = True) -> GridFit:
-    """:func:`fit_grid`, loaded from ``units`` when that unit is finished there (and saved there once trained)."""
-    if units is None:
-        return fit_grid(batch, split, kind, pcfg, grid, progress=progress)
-    cfg, g = _unit_setup(batch, split, kind, pcfg, grid)
-    identity = search_units.unit_identity(batch, split, cfg, train_config_for(pcfg, kind), g)
-    unit = units.load(identity, cfg, g)
-    if unit is not None:
-        return GridFit(str(batch.feature_name), cfg, unit.trained, unit.auc_seen, unit.auc_raw)
-    gf = fit_grid(batch, split, kind, pcfg, grid, progress=progress)
-    units.save(identity, search_units.Unit(gf.trained, gf.auc_seen, gf.auc_raw))
-    return gf
 
 
 def _fit_result(gf: GridFit, i: int, *, with_feature: bool) -> FitResult:
@@ -189,7 +119,7 @@ def _finish_seed(
     """Score the selected config on eval-seen / eval-unseen, calibrate CP on eval-seen successes
     (both quantile rules: the table reports each one's coverage), and measure."""
     seed = split.seed
-    horizon = _horizon(batch)
+    horizon = task_horizon(batch)
     parts = {"seen": split.eval_seen, "unseen": split.eval_unseen}
     scores, auc, auc_full = {}, {}, {}
     for name, rows in parts.items():
@@ -249,6 +179,13 @@ def _select(table: np.ndarray, how: str) -> np.ndarray:
     return np.full(table.shape[0], int(np.argmax(mean)))
 
 
+def _mean_over_seeds(raw: np.ndarray) -> list[float]:
+    """Per candidate, its raw eval-seen AUC averaged over the seeds that have one (NaN where none has)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # "mean of empty slice": halving's candidates cut early
+        return [float(x) for x in np.nanmean(raw, 0)]
+
+
 def run_model(batches: Mapping[str, RolloutBatch], kind: ModelKind, pcfg: ProtocolConfig, *, progress: bool = True,
               units: search_units.SearchUnits | None = None) -> tuple[MethodResult, tuple[SeedArtefacts, ...]]:
     """One SAFE model over every seed: search (features × grid, each unit loaded from ``units`` when
@@ -256,8 +193,12 @@ def run_model(batches: Mapping[str, RolloutBatch], kind: ModelKind, pcfg: Protoc
     features, grid, missing = search_space(batches, kind, pcfg)
     ref = batches[features[0]]
     split_list = [splits.task_split(ref.task_ids, s, rule=pcfg.split_rule) for s in pcfg.seeds]
-    fits = [[fit_unit(batches[f], sp, kind, pcfg, grid, units, progress=progress) for f in features]
-            for sp in split_list]
+    halving_info = None
+    if pcfg.search == "halving":
+        fits, halving_info = halving.search(batches, features, split_list, kind, pcfg, grid, units, progress=progress)
+    else:
+        fits = [[fit_unit(batches[f], sp, kind, pcfg, grid, units, progress=progress) for f in features]
+                for sp in split_list]
     n_grid = len(fits[0][0].auc_seen)
     table = np.stack([np.concatenate([gf.auc_seen for gf in row]) for row in fits])  # [seeds, features * grid]
     raw = np.stack([np.concatenate([gf.auc_raw for gf in row]) for row in fits])
@@ -276,7 +217,9 @@ def run_model(batches: Mapping[str, RolloutBatch], kind: ModelKind, pcfg: Protoc
     name = MODEL_NAMES[kind]
     search = {"features": list(features), "features_not_in_store": list(missing), "lrs": list(grid.lrs),
               "l2s": list(grid.l2s), "init_seeds": list(grid.init_seeds), "select": pcfg.select,
-              "mean_auc_seen": [float(x) for x in np.nanmean(raw, 0)]}
+              "mean_auc_seen": _mean_over_seeds(raw), "search": pcfg.search}
+    if halving_info is not None:
+        search["halving"] = halving_info
     row = MethodResult.of(name, f"safe_{kind}", SAFE_GROUP, [r for r, _ in runs], pcfg.alpha, search=search)
     return row, tuple(a for _, a in runs)
 

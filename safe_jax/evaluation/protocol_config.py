@@ -16,6 +16,7 @@ from safe_jax.method import conformal, training
 from safe_jax.method.detectors import ModelKind
 from safe_jax.shared import checks
 
+SEARCHES = ("exhaustive", "halving")
 DEFAULT_ALPHAS = tuple(float(a) for a in np.round(np.arange(0.01, 0.505, 0.01), 2))  # includes 0.15
 
 
@@ -60,6 +61,11 @@ class ProtocolConfig:
     preset: str | None = None
     """search a paper preset's space (features x lr x λ) instead of --lrs/--l2s on one feature: pi0-libero,
     pi0fast-libero, openvla-libero or pi0star-simplerenv (--show-preset prints its space)"""
+    search: Literal["exhaustive", "halving"] = "exhaustive"
+    """'exhaustive': every configuration of the search space to the full epochs (the paper's); 'halving':
+    successive halving, the best 1/η of each rung trained on (safe_jax.evaluation.halving)"""
+    halving_eta: int = 3
+    """--search halving: each rung keeps the best 1/η of the configurations"""
     seconds_per_call: float = early.SECONDS_PER_CALL
     """wall time of one policy call, for lead times in seconds: 0.25 s = LIBERO's 5 replanned env steps at 20 Hz"""
 
@@ -73,6 +79,12 @@ class ProtocolConfig:
             if getattr(self, name) not in allowed:
                 raise checks.ConfigError(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}, "
                                          f"got {getattr(self, name)!r}")
+        if self.search not in SEARCHES:
+            raise checks.ConfigError(f"--search must be one of {', '.join(SEARCHES)}, got {self.search!r}")
+        checks.at_least(self.halving_eta, 2, name="--halving-eta")
+        if self.search == "halving" and self.select != "mean":
+            raise checks.ConfigError("--search halving ranks configurations by their eval-seen AUC averaged over "
+                                     "the seeds: it needs --select mean")
         if self.preset is not None and self.preset not in presets.PRESETS:
             raise checks.ConfigError(f"--preset must be one of {', '.join(presets.PRESETS)}, got {self.preset!r}")
 

@@ -9,6 +9,10 @@ rerun loads a unit whose digest matches instead of training it; anything that wo
 unit's numbers gives another digest, so a stale unit is never reused. Seeds are separate units,
 so a search can also be split across runs or machines (``--seeds 0`` on one, ``--seeds 1`` on
 another) and their unit files copied into one directory.
+
+Successive halving (:mod:`safe_jax.evaluation.halving`) keeps one :class:`RungUnit` per (split seed, feature,
+model, rung): the state its configs reached (params, Adam states, shuffling keys), so a rerun resumes at the
+last finished rung, training the survivors on from there.
 """
 
 from __future__ import annotations
@@ -87,7 +91,8 @@ class SearchUnits:
     def path(self, identity: dict) -> Path:
         digest = hashlib.sha256(_canonical(identity).encode()).hexdigest()[:24]
         d = identity["detector"]
-        return self.root / f"{d['kind']}-seed{identity['split']['seed']}-{digest}.npz"
+        rung = f"-rung{identity['halving']['rung']}" if "halving" in identity else ""
+        return self.root / f"{d['kind']}-seed{identity['split']['seed']}{rung}-{digest}.npz"
 
     def load(self, identity: dict, config: det_lib.DetectorConfig, grid: training.Grid) -> Unit | None:
         """The finished unit of ``identity``, or None when there is none (or it cannot be read: it is then
@@ -126,3 +131,53 @@ def _read(path: Path, identity: dict, config: det_lib.DetectorConfig, grid: trai
         params = jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(a) for a in leaves])
         return Unit(training.TrainResult(params=params, losses=losses, grid=grid, config=config),
                     auc_seen=z["auc_seen"], auc_raw=z["auc_raw"])
+
+
+@dataclasses.dataclass(frozen=True)
+class RungUnit:
+    """One finished rung of a halving search for one (split, feature): the state its configs reached, the
+    losses of the rung's epochs and their eval-seen ROC-AUCs (raw, and -inf where diverged)."""
+
+    state: training.GridState
+    losses: GridLosses
+    auc_seen: np.ndarray
+    auc_raw: np.ndarray
+
+
+def _state_leaves(state: training.GridState) -> list:
+    return [*jax.tree_util.tree_leaves((state.params, state.opt_state)), jax.random.key_data(state.keys)]
+
+
+def save_rung(units: SearchUnits, identity: dict, unit: RungUnit) -> Path:
+    arrays = {f"leaf_{i}": np.asarray(a) for i, a in enumerate(_state_leaves(unit.state))}
+    arrays.update(losses=np.asarray(unit.losses), auc_seen=unit.auc_seen, auc_raw=unit.auc_raw,
+                  epochs=np.asarray(unit.state.epochs), identity=np.frombuffer(_canonical(identity).encode(), np.uint8))
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return atomic.write_bytes(units.path(identity), lambda f: f.write(buf.getbuffer()))
+
+
+def load_rung(units: SearchUnits, identity: dict, like: training.GridState) -> RungUnit | None:
+    """The finished rung of ``identity`` (its state shaped like ``like``: the same configs at any epoch), or None
+    when there is none or it cannot be read (it is then trained again and its file replaced)."""
+    path = units.path(identity)
+    if not path.exists():
+        return None
+    try:
+        with open_regular(path, max_bytes=MAX_UNIT_BYTES, what="search unit") as f, \
+                np.load(f, allow_pickle=False) as z:
+            if bytes(z["identity"]).decode() != _canonical(identity):
+                raise ValueError("it was written for other inputs")
+            want = _state_leaves(like)
+            leaves = [z[f"leaf_{i}"] for i in range(len(want))]
+            for leaf, w in zip(leaves, want, strict=True):
+                if leaf.shape != w.shape or leaf.dtype != w.dtype:
+                    raise ValueError(f"a state leaf is {leaf.dtype}{leaf.shape}, expected {w.dtype}{w.shape}")
+            treedef = jax.tree_util.tree_structure((like.params, like.opt_state))
+            params, opt_state = jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(a) for a in leaves[:-1]])
+            keys = jax.random.wrap_key_data(jax.numpy.asarray(leaves[-1]), impl=jax.random.key_impl(like.keys))
+            state = training.GridState(params, opt_state, keys, int(z["epochs"]))
+            return RungUnit(state, z["losses"], z["auc_seen"], z["auc_raw"])
+    except (StoreError, OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        print(f"search unit {path} is unreadable ({e}); training it again")
+        return None

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 import dataclasses
 import functools
 import math
+from typing import Any
 
 from flax import nnx
 import jax
@@ -227,6 +228,84 @@ class TrainResult:
     config: det_lib.DetectorConfig
 
 
+@dataclasses.dataclass(frozen=True)
+class GridState:
+    """A grid part-way through training: its params, Adam states and shuffling keys (each leaf with a leading
+    [g] axis) after ``epochs`` epochs, so training can go on from there (successive halving does)."""
+
+    params: nnx.State
+    opt_state: Any
+    keys: jax.Array
+    epochs: int
+
+    def take(self, rows: Sequence[int]) -> GridState:
+        """The configs ``rows`` of the grid (in that order)."""
+        idx = jnp.asarray(np.asarray(rows, np.int32))
+        pick = functools.partial(jax.tree_util.tree_map, lambda a: a[idx])
+        return GridState(pick(self.params), pick(self.opt_state), self.keys[idx], self.epochs)
+
+
+def _inputs(det_cfg: det_lib.DetectorConfig, x, mask, labels):
+    x = jnp.asarray(x, jnp.float32)
+    if x.ndim != 3 or x.shape[-1] != det_cfg.input_dim:
+        raise ValueError(f"features must be [N, T, {det_cfg.input_dim}], got {tuple(x.shape)}")
+    if int(x.shape[0]) == 0:
+        raise ValueError("no training rollouts")
+    return x, jnp.asarray(mask, bool), jnp.asarray(labels, jnp.int32)
+
+
+def _chunking(epochs: int, chunks: int) -> tuple[int, int]:
+    """(calls, epochs per call): at most ``chunks`` calls of one compiled scan, dividing ``epochs`` evenly."""
+    chunks = max(1, min(chunks, epochs))
+    while epochs % chunks:
+        chunks -= 1
+    return chunks, epochs // chunks
+
+
+def init_grid_state(det_cfg: det_lib.DetectorConfig, grid: Grid, n_rollouts: int,
+                    train_cfg: TrainConfig | None = None) -> GridState:
+    """Every config of ``grid`` at epoch 0: its initial params (from its seed), Adam state and key."""
+    train_cfg = TrainConfig() if train_cfg is None else train_cfg
+    init, _ = _compiled(det_cfg, train_cfg, int(n_rollouts), 1)
+    params, opt_state, keys = init(jnp.asarray(grid.seed, jnp.uint32), jnp.asarray(grid.lr, jnp.float32))
+    return GridState(params, opt_state, keys, 0)
+
+
+def advance_grid(
+    det_cfg: det_lib.DetectorConfig,
+    grid: Grid,
+    state: GridState,
+    x: Features,
+    mask: Mask,
+    labels: PerRollout,
+    epochs: int,
+    train_cfg: TrainConfig | None = None,
+    *,
+    chunks: int = 10,
+    progress: bool = True,
+    desc: str | None = None,
+) -> tuple[GridState, GridLosses]:
+    """Train every config of ``grid`` (vmapped) ``epochs`` more epochs from ``state``: the same numbers as
+    one uninterrupted run of the same epochs in the same calls. Returns the new state and the epochs' losses."""
+    train_cfg = TrainConfig() if train_cfg is None else train_cfg
+    x, mask, labels = _inputs(det_cfg, x, mask, labels)
+    calls, per_chunk = _chunking(epochs, chunks)
+    _, step = _compiled(det_cfg, train_cfg, int(x.shape[0]), per_chunk)
+    lrs = jnp.asarray(grid.lr, jnp.float32)
+    l2s = jnp.asarray(grid.l2, jnp.float32)
+    params, opt_state, keys = state.params, state.opt_state, state.keys
+    all_losses = []
+    bar = tqdm(total=epochs, desc=desc or f"train {det_cfg.kind} x{len(grid)}", disable=not progress, leave=False)
+    for _ in range(calls):
+        params, opt_state, keys, losses = step(params, opt_state, keys, lrs, l2s, x, mask, labels)
+        losses = np.asarray(losses)
+        all_losses.append(losses)
+        bar.update(per_chunk)
+        bar.set_postfix(loss=f"{np.nanmin(losses[:, -1]):.4g}")
+    bar.close()
+    return GridState(params, opt_state, keys, state.epochs + epochs), np.concatenate(all_losses, axis=1)
+
+
 def train_grid(
     det_cfg: det_lib.DetectorConfig,
     grid: Grid,
@@ -244,38 +323,13 @@ def train_grid(
     The epochs run as ``chunks`` calls of one compiled scan so that a progress bar can move;
     the program is compiled once and the result is identical to a single scan."""
     train_cfg = TrainConfig() if train_cfg is None else train_cfg
-    x = jnp.asarray(x, jnp.float32)
-    mask = jnp.asarray(mask, bool)
-    labels = jnp.asarray(labels, jnp.int32)
-    if x.ndim != 3 or x.shape[-1] != det_cfg.input_dim:
-        raise ValueError(f"features must be [N, T, {det_cfg.input_dim}], got {tuple(x.shape)}")
-    n = int(x.shape[0])
-    if n == 0:
-        raise ValueError("no training rollouts")
-    chunks = max(1, min(chunks, train_cfg.epochs))
-    while train_cfg.epochs % chunks:
-        chunks -= 1
-    per_chunk = train_cfg.epochs // chunks
-    init, step = _compiled(det_cfg, train_cfg, n, per_chunk)
-
-    seeds = jnp.asarray(grid.seed, jnp.uint32)
-    lrs = jnp.asarray(grid.lr, jnp.float32)
-    l2s = jnp.asarray(grid.l2, jnp.float32)
-    params, opt_state, keys = init(seeds, lrs)
-    all_losses = []
-    bar = tqdm(total=train_cfg.epochs, desc=desc or f"train {det_cfg.kind} x{len(grid)}", disable=not progress,
-               leave=False)
-    for _ in range(chunks):
-        params, opt_state, keys, losses = step(params, opt_state, keys, lrs, l2s, x, mask, labels)
-        losses = np.asarray(losses)
-        all_losses.append(losses)
-        bar.update(per_chunk)
-        bar.set_postfix(loss=f"{np.nanmin(losses[:, -1]):.4g}")
-    bar.close()
-    losses = np.concatenate(all_losses, axis=1)
+    x, mask, labels = _inputs(det_cfg, x, mask, labels)
+    state = init_grid_state(det_cfg, grid, int(x.shape[0]), train_cfg)
+    state, losses = advance_grid(det_cfg, grid, state, x, mask, labels, train_cfg.epochs, train_cfg, chunks=chunks,
+                                 progress=progress, desc=desc)
     if not np.isfinite(losses[:, -1]).any():
         raise FloatingPointError("every config's training loss is NaN/inf: check the features' scale")
-    return TrainResult(params=params, losses=losses, grid=grid, config=det_cfg)
+    return TrainResult(params=state.params, losses=losses, grid=grid, config=det_cfg)
 
 
 @functools.lru_cache(maxsize=32)
