@@ -24,22 +24,14 @@ from libero_runner.collection.config import CollectArgs, CollectError, CollectSu
 from libero_runner.collection.episode_runner import EpisodeRunner, episode_meta, error_result, error_streak
 from libero_runner.collection.planning import WorkItem
 from libero_runner.collection.video import write_video
+from safe_jax.evaluation.search_backend import JAX_ENV_VARS
 from safe_jax.shared.errors import SafeJaxError
 
 log = logging.getLogger(__name__)
 
 # Set in every worker's runtime env from the driver's environment (rendering backend, JAX on CPU,
 # the compile cache): a worker on another node must render and compile the way the driver asked.
-WORKER_ENV_VARS = (
-    "MUJOCO_GL",
-    "PYOPENGL_PLATFORM",
-    "MUJOCO_EGL_DEVICE_ID",
-    "JAX_PLATFORMS",
-    "JAX_COMPILATION_CACHE_DIR",
-    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
-    "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES",
-    "XLA_PYTHON_CLIENT_PREALLOCATE",
-)
+WORKER_ENV_VARS = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "MUJOCO_EGL_DEVICE_ID", *JAX_ENV_VARS)
 
 
 def worker_env_vars(environ: dict[str, str] | None = None) -> dict[str, str]:

@@ -19,7 +19,7 @@ from safe_jax.baselines import report as baseline_report
 from safe_jax.baselines import table as baseline_table
 from safe_jax.baselines.loading import extras_in_every_episode
 from safe_jax.commands.output_targets import check_report_dir
-from safe_jax.evaluation import axes, axes_report, evaluate, metrics, plots, presets, report, splits
+from safe_jax.evaluation import axes, axes_report, evaluate, metrics, plots, presets, report, search_backend, splits
 from safe_jax.evaluation.axes_input import AxesError, shifted_rollouts
 from safe_jax.evaluation.measure_options import MeasureOptions
 from safe_jax.evaluation.protocol_config import ProtocolConfig
@@ -51,21 +51,36 @@ class Evaluate:
     """keep each finished (seed, feature, model) unit of SAFE's search here and load it instead of training it
     again, so an interrupted evaluate resumes where it stopped (default: OUT/search; a unit is reused only for
     the same rollouts, split, configs and library versions)"""
+    backend: search_backend.SearchBackend = "local"
+    """where SAFE's search units train: 'local' (this process) or 'ray' (one Ray task per unit; the same
+    result; the units stay on this machine's --search-dir)"""
+    ray_address: str | None = None
+    """--backend ray: a running cluster ('auto', or host:port); unset: Ray is started on this machine"""
     shift_stores: tuple[Path, ...] = ()
     """rollout stores of perturbed variants of the base suite (same policy and feature; only read): also
     evaluate on the three axes (unseen tasks / seen tasks shifted / unseen tasks shifted) into axes.*"""
     protocol: Annotated[ProtocolConfig, tyro.conf.OmitArgPrefixes] = dataclasses.field(
         default_factory=ProtocolConfig)
 
+    def __post_init__(self):
+        if self.backend not in search_backend.SEARCH_BACKENDS:
+            raise ConfigError(f"--backend must be one of {', '.join(search_backend.SEARCH_BACKENDS)}, "
+                              f"got {self.backend!r}")
+        if self.ray_address is not None and self.backend != "ray":
+            raise ConfigError("--ray-address needs --backend ray")
+
 
 def run_evaluation(batch, out: Path, protocol_config: ProtocolConfig, *, baselines: bool, store_name: str,
                    features: dict | None = None, baselines_as: str = "paper", shifted: dict | None = None,
-                   search_dir: Path | None = None):
+                   search_dir: Path | None = None, backend: search_backend.SearchBackend = "local",
+                   ray_address: str | None = None):
     """SAFE under ``protocol_config`` (and, with ``baselines``, every Table 1 baseline on the same splits) into
     ``out``. ``features`` ({name: batch}, same episodes as ``batch``) are what a preset searches. ``shifted``
     ({feature: axes_input.ShiftedRollouts}): also the three axes (axes.json / axes.md / axes.png).
-    ``search_dir``: where the search's finished units are kept and resumed from (none kept when None)."""
-    results = evaluate.run_protocol(features or batch, protocol_config, search_dir=search_dir)
+    ``search_dir``: where the search's finished units are kept and resumed from (none kept when None);
+    ``backend``: where they train (:mod:`safe_jax.evaluation.search_backend`)."""
+    with search_backend.runner(backend, address=ray_address) as run:
+        results = evaluate.run_protocol(features or batch, protocol_config, search_dir=search_dir, run=run)
     extra, baseline_run, extra_tables = None, None, ""
     if baselines:
         extra_evals = None if shifted is None else [{f: rollouts.batch for f, rollouts in shifted.items()
@@ -144,7 +159,8 @@ def run(a: Evaluate):
     search_dir = a.out / "search" if a.search_dir is None else a.search_dir
     check_report_dir(search_dir, option="--search-dir")
     return run_evaluation(batch, a.out, a.protocol, baselines=a.methods == "all", store_name=str(a.store),
-                          features=features, baselines_as=a.baselines_as, shifted=shifted, search_dir=search_dir)
+                          features=features, baselines_as=a.baselines_as, shifted=shifted, search_dir=search_dir,
+                          backend=a.backend, ray_address=a.ray_address)
 
 
 def load_shifted(base_store: Path, stores: Sequence[Path], base: dict, extras: Sequence[str]) -> dict:

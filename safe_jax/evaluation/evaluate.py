@@ -37,7 +37,7 @@ from safe_jax.evaluation.grid_fit import (
     GridFit,
     ProtocolError,
     fit_grid,
-    fit_unit,
+    fit_units,
     task_horizon,
 )
 from safe_jax.evaluation.protocol_config import ProtocolConfig, SafeGrid, protocol_alphas
@@ -187,18 +187,21 @@ def _mean_over_seeds(raw: np.ndarray) -> list[float]:
 
 
 def run_model(batches: Mapping[str, RolloutBatch], kind: ModelKind, pcfg: ProtocolConfig, *, progress: bool = True,
-              units: search_units.SearchUnits | None = None) -> tuple[MethodResult, tuple[SeedArtefacts, ...]]:
+              units: search_units.SearchUnits | None = None, run=None
+              ) -> tuple[MethodResult, tuple[SeedArtefacts, ...]]:
     """One SAFE model over every seed: search (features × grid, each unit loaded from ``units`` when
-    finished there), select, report."""
+    finished there, the others trained on ``run``'s backend, default this process), select, report."""
     features, grid, missing = search_space(batches, kind, pcfg)
     ref = batches[features[0]]
     split_list = [splits.task_split(ref.task_ids, s, rule=pcfg.split_rule) for s in pcfg.seeds]
     halving_info = None
     if pcfg.search == "halving":
-        fits, halving_info = halving.search(batches, features, split_list, kind, pcfg, grid, units, progress=progress)
+        fits, halving_info = halving.search(batches, features, split_list, kind, pcfg, grid, units, run,
+                                            progress=progress)
     else:
-        fits = [[fit_unit(batches[f], sp, kind, pcfg, grid, units, progress=progress) for f in features]
-                for sp in split_list]
+        flat = fit_units([(batches[f], sp, kind, pcfg, grid) for sp in split_list for f in features], units, run,
+                         progress=progress)
+        fits = [flat[i * len(features):(i + 1) * len(features)] for i in range(len(split_list))]
     n_grid = len(fits[0][0].auc_seen)
     table = np.stack([np.concatenate([gf.auc_seen for gf in row]) for row in fits])  # [seeds, features * grid]
     raw = np.stack([np.concatenate([gf.auc_raw for gf in row]) for row in fits])
@@ -239,20 +242,21 @@ class ProtocolResult:
 
 def run_protocol(
     batch: RolloutBatch | Mapping[str, RolloutBatch], pcfg: ProtocolConfig | None = None, *, progress: bool = True,
-    search_dir: Path | None = None,
+    search_dir: Path | None = None, run=None,
 ) -> ProtocolResult:
     """SAFE-MLP / SAFE-LSTM under the paper's protocol, every seed of ``pcfg.seeds`` (default: the paper's).
 
     ``batch`` may be several features of one store ({feature name: batch}, same episodes), the
     aggregations a preset searches. With ``search_dir``, each finished (seed, feature, model) unit of
     the search is kept there and a rerun loads it instead of training it
-    (:mod:`safe_jax.evaluation.search_units`); the result is the same either way."""
+    (:mod:`safe_jax.evaluation.search_units`); the result is the same either way. ``run``: where the units
+    train (:mod:`safe_jax.evaluation.search_backend`; default this process), the same result on any."""
     pcfg = ProtocolConfig() if pcfg is None else pcfg
     batches = {str(batch.feature_name): batch} if isinstance(batch, RolloutBatch) else dict(batch)
     units = None if search_dir is None else search_units.SearchUnits(Path(search_dir))
     methods, artefacts = {}, {}
     for kind in pcfg.models:
-        row, arts = run_model(batches, kind, pcfg, progress=progress, units=units)
+        row, arts = run_model(batches, kind, pcfg, progress=progress, units=units, run=run)
         methods[row.name] = row
         artefacts[row.name] = arts
     return ProtocolResult(protocol=dataclasses.asdict(pcfg), methods=methods, artefacts=artefacts)

@@ -4,6 +4,7 @@ directory when that unit is finished there (:mod:`safe_jax.evaluation.search_uni
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import dataclasses
 from typing import Any
 
@@ -12,7 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Float
 import numpy as np
 
-from safe_jax.evaluation import metrics, search_units, splits
+from safe_jax.evaluation import metrics, search_backend, search_units, splits
 from safe_jax.evaluation.protocol_config import ProtocolConfig, SafeGrid, train_config_for
 from safe_jax.method import detectors as det_lib
 from safe_jax.method import training
@@ -98,18 +99,40 @@ def eval_seen_aucs(batch: RolloutBatch, split: splits.Split, cfg: det_lib.Detect
     return np.where(np.isfinite(final_losses) & np.isfinite(aucs), aucs, -np.inf), aucs
 
 
-def fit_unit(batch: RolloutBatch, split: splits.Split, kind: ModelKind, pcfg: ProtocolConfig, grid: SafeGrid,
-             units: search_units.SearchUnits | None, *, progress: bool = True) -> GridFit:
-    """:func:`fit_grid`, loaded from ``units`` when that unit is finished there (and saved there once trained)."""
-    if units is None:
-        return fit_grid(batch, split, kind, pcfg, grid, progress=progress)
-    cfg, g = unit_setup(batch, split, kind, pcfg, grid)
-    identity = search_units.unit_identity(batch, split, cfg, train_config_for(pcfg, kind), g)
-    unit = units.load(identity, cfg, g)
-    if unit is not None:
-        return GridFit(str(batch.feature_name), cfg, unit.trained, unit.auc_seen, unit.auc_raw)
-    gf = fit_grid(batch, split, kind, pcfg, grid, progress=progress)
-    units.save(identity, search_units.Unit(gf.trained, gf.auc_seen, gf.auc_raw))
-    return gf
+def fit_units(calls: Sequence[tuple[RolloutBatch, splits.Split, ModelKind, ProtocolConfig, SafeGrid]],
+              units: search_units.SearchUnits | None, run=None, *, progress: bool = True) -> list[GridFit]:
+    """:func:`fit_grid` of each ``(batch, split, kind, pcfg, grid)``, loaded from ``units`` when that unit is
+    finished there; the others trained on ``run``'s backend (:mod:`~safe_jax.evaluation.search_backend`;
+    default here) and each saved to ``units`` as it finishes."""
+    run = search_backend.Local() if run is None else run
+    out: list[GridFit | None] = [None] * len(calls)
+    identities = [None] * len(calls)
+    todo = []
+    for i, (batch, split, kind, pcfg, grid) in enumerate(calls):
+        if units is not None:
+            cfg, g = unit_setup(batch, split, kind, pcfg, grid)
+            identities[i] = search_units.unit_identity(batch, split, cfg, train_config_for(pcfg, kind), g)
+            unit = units.load(identities[i], cfg, g)
+            if unit is not None:
+                out[i] = GridFit(str(batch.feature_name), cfg, unit.trained, unit.auc_seen, unit.auc_raw)
+                continue
+        todo.append(i)
+
+    def finished(j: int, gf: GridFit) -> None:
+        i = todo[j]
+        out[i] = gf
+        if units is not None:
+            units.save(identities[i], search_units.Unit(gf.trained, gf.auc_seen, gf.auc_raw))
+
+    local = isinstance(run, search_backend.Local)
+    run.map(fit_grid_task, [(*calls[i], "bar" if progress and local else "") for i in todo], done=finished,
+            desc=f"{len(todo)} search units")
+    return out
 
 
+def fit_grid_task(batch: RolloutBatch, split: splits.Split, kind: ModelKind, pcfg: ProtocolConfig, grid: SafeGrid,
+                  bar: str = "") -> GridFit:
+    """:func:`fit_grid` with its arrays on the host: what a search unit returns from wherever it ran (``bar``:
+    non-empty to show its progress bar)."""
+    gf = fit_grid(batch, split, kind, pcfg, grid, progress=bool(bar))
+    return dataclasses.replace(gf, trained=dataclasses.replace(gf.trained, params=training.to_host(gf.trained.params)))

@@ -12,7 +12,8 @@ With η = 3 and n configurations, the rungs are ``K + 1 = ⌊log_η n⌋ + 1`` b
 epoch), keeping ``⌈n / η^k⌉``: for the π0-LIBERO preset's 135 configurations and E = 1000, 12 / 37 / 111 / 333
 / 1000 epochs for 135 / 45 / 15 / 5 / 2 configurations, about 5 % of the exhaustive configuration-epochs.
 
-Each (split, feature, rung) is a :class:`~safe_jax.evaluation.search_units.RungUnit` in the search directory,
+Each (split, feature, rung) is a unit: trained where ``run`` says (:mod:`~safe_jax.evaluation.search_backend`),
+kept as a :class:`~safe_jax.evaluation.search_units.RungUnit` in the search directory,
 named by everything that determines it (the unit's inputs, the schedule, and which rows trained at each rung so
 far), so an interrupted search resumes at its last finished rung and gives the same result.
 """
@@ -25,7 +26,7 @@ import math
 
 import numpy as np
 
-from safe_jax.evaluation import search_units, splits
+from safe_jax.evaluation import search_backend, search_units, splits
 from safe_jax.evaluation.grid_fit import MODEL_NAMES, GridFit, eval_seen_aucs, train_set, unit_setup
 from safe_jax.evaluation.protocol_config import ProtocolConfig, SafeGrid, train_config_for
 from safe_jax.method import training
@@ -84,11 +85,13 @@ def _rank(tracks: Mapping[tuple[int, int], _Track], alive: Sequence[tuple[int, i
 
 
 def search(batches: Mapping[str, RolloutBatch], features: Sequence[str], split_list: Sequence[splits.Split],
-           kind: ModelKind, pcfg: ProtocolConfig, grid: SafeGrid, units: search_units.SearchUnits | None, *,
-           progress: bool = True) -> tuple[list[list[GridFit]], dict]:
+           kind: ModelKind, pcfg: ProtocolConfig, grid: SafeGrid, units: search_units.SearchUnits | None,
+           run=None, *, progress: bool = True) -> tuple[list[list[GridFit]], dict]:
     """The halving search of one model: per split and feature a :class:`GridFit` over the whole grid in which only
     the last rung's rows are selectable (the others' AUC is -inf and their losses NaN past the epochs they
     trained), and a record of the rungs for the report."""
+    run = search_backend.Local() if run is None else run
+    local = isinstance(run, search_backend.Local)
     train_cfg = train_config_for(pcfg, kind)
     n_seeds = len(grid.init_seeds)
     per_feature = len(grid.lrs) * len(grid.l2s)
@@ -109,11 +112,22 @@ def search(batches: Mapping[str, RolloutBatch], features: Sequence[str], split_l
         if k > 0:
             order = np.argsort(-_rank(tracks, alive, n_seeds, len(split_list)), kind="stable")
             alive = sorted(alive[i] for i in order[:rung.configs])
+        todo = []  # (track, call, unit identity, rows) of this rung's units not finished yet
         for (si, f), t in tracks.items():
             rows = [c * n_seeds + s for ff, c in alive if ff == f for s in range(n_seeds)]
-            if rows:
-                _train_rung(t, rows, k, rung, rungs, train_cfg, units, progress=progress,
-                            desc=f"{MODEL_NAMES[kind]} seed {split_list[si].seed} rung {k} ({len(rows)} configs)")
+            if rows and (prepared := _prepare_rung(t, rows, k, rung, rungs, train_cfg, units)) is not None:
+                call, key, rows = prepared
+                desc = f"{MODEL_NAMES[kind]} seed {split_list[si].seed} rung {k} ({len(rows)} configs)"
+                todo.append((t, (*call, desc if progress and local else ""), key, rows))
+
+        def finished(j: int, result, todo=todo) -> None:
+            t, call, key, rows = todo[j]
+            state, losses, sel, raw = result
+            if units is not None:
+                search_units.save_rung(units, key, search_units.RungUnit(state, losses, sel, raw))
+            _keep(t, rows, call[4].epochs, state, losses, sel)
+
+        run.map(advance_task, [c for _, c, _, _ in todo], done=finished, desc=f"{MODEL_NAMES[kind]} rung {k}")
         ranked = _rank(tracks, alive, n_seeds, len(split_list))
         record.append({"epochs": rung.epochs, "configs": len(alive),
                        "kept": [{"feature": features[f], **tracks[(0, f)].grid.config(c * n_seeds),
@@ -138,8 +152,10 @@ def search(batches: Mapping[str, RolloutBatch], features: Sequence[str], split_l
     return fits, info
 
 
-def _train_rung(t: _Track, rows: list[int], k: int, rung: Rung, rungs: Sequence[Rung], train_cfg, units, *,
-                progress: bool, desc: str) -> None:
+def _prepare_rung(t: _Track, rows: list[int], k: int, rung: Rung, rungs: Sequence[Rung], train_cfg, units
+                  ) -> tuple | None:
+    """Set up one (split, feature) of rung ``k``: loaded from ``units`` if finished there (then None), else the
+    call of :func:`advance_task` that trains it and the unit identity to save it under."""
     batch, sp, cfg, tr, labels, identity = t.fit_inputs
     sub = training.Grid(*(tuple(getattr(t.grid, a)[r] for r in rows) for a in ("lr", "l2", "seed")))
     if t.state is None:
@@ -154,13 +170,19 @@ def _train_rung(t: _Track, rows: list[int], k: int, rung: Rung, rungs: Sequence[
         done = search_units.load_rung(units, key, dataclasses.replace(start, epochs=rung.epochs))
         if done is not None:
             _keep(t, rows, start.epochs, done.state, done.losses, done.auc_seen)
-            return
-    state, losses = training.advance_grid(cfg, sub, start, tr.features, tr.mask, labels, rung.epochs - start.epochs,
-                                          train_cfg, progress=progress, desc=desc)
-    sel, raw = eval_seen_aucs(batch, sp, cfg, state.params, losses[:, -1])
-    if units is not None:
-        search_units.save_rung(units, key, search_units.RungUnit(state, losses, sel, raw))
-    _keep(t, rows, start.epochs, state, losses, sel)
+            return None
+    return (batch, sp, cfg, sub, start.to_host(), tr, labels, rung.epochs - start.epochs, train_cfg), key, rows
+
+
+def advance_task(batch: RolloutBatch, split: splits.Split, cfg, grid: training.Grid, start: training.GridState,
+                 tr: RolloutBatch, labels, epochs: int, train_cfg: training.TrainConfig, bar: str = ""):
+    """One (split, feature) of a rung, wherever it runs: ``epochs`` more epochs from ``start`` and the eval-seen
+    AUCs; (state, losses, selectable AUCs, raw AUCs), the state on the host. ``bar``: the progress bar's
+    title ('' for none)."""
+    state, losses = training.advance_grid(cfg, grid, start.to_device(), tr.features, tr.mask, labels, epochs,
+                                          train_cfg, progress=bool(bar), desc=bar or None)
+    sel, raw = eval_seen_aucs(batch, split, cfg, state.params, losses[:, -1])
+    return state.to_host(), losses, sel, raw
 
 
 def _keep(t: _Track, rows: list[int], from_epoch: int, state, losses, auc) -> None:

@@ -238,11 +238,27 @@ class GridState:
     keys: jax.Array
     epochs: int
 
+    def to_host(self) -> GridState:
+        """The state with numpy arrays and raw key data: picklable, device-free (what crosses a process)."""
+        return GridState(to_host(self.params), to_host(self.opt_state), np.asarray(jax.random.key_data(self.keys)),
+                         self.epochs)
+
+    def to_device(self) -> GridState:
+        """A :meth:`to_host` state made ready to train on (its keys typed again)."""
+        keys = self.keys if jnp.issubdtype(self.keys.dtype, jax.dtypes.prng_key) else \
+            jax.random.wrap_key_data(jnp.asarray(self.keys))
+        return GridState(self.params, self.opt_state, keys, self.epochs)
+
     def take(self, rows: Sequence[int]) -> GridState:
         """The configs ``rows`` of the grid (in that order)."""
         idx = jnp.asarray(np.asarray(rows, np.int32))
         pick = functools.partial(jax.tree_util.tree_map, lambda a: a[idx])
         return GridState(pick(self.params), pick(self.opt_state), self.keys[idx], self.epochs)
+
+
+def to_host(tree):
+    """Every array leaf of ``tree`` as a numpy array: picklable and device-free."""
+    return jax.tree_util.tree_map(np.asarray, tree)
 
 
 def _inputs(det_cfg: det_lib.DetectorConfig, x, mask, labels):
