@@ -149,3 +149,27 @@ def test_a_reference_of_another_detector_or_a_state_of_another_reference_is_refu
 def test_serve_drift_options_are_one_line_errors(options, message):
     with pytest.raises(ConfigError, match=message):
         serve_cli.Args(**options)
+
+
+def test_an_episode_end_compiles_nothing_once_warm(monitor, tmp_path, caplog):
+    # the p-value's comparison set grows by one each episode: an eager jnp op there would compile (and keep) a
+    # program per length, a leak of megabytes an episode in a long-running server
+    from openpi_hooks.serving.episodes import Session
+
+    ref = _reference(tmp_path / "ref.json", monitor, np.linspace(-1.0, 1.0, 30))
+    watch = DriftWatch.open(tmp_path / "drift.json", ref, monitor)
+
+    def episode(i):
+        s = Session()
+        s.scored(0.1 * i, 0.5)
+        s.scored(0.05 * i, 0.5)
+        watch.finish(s)
+
+    for i in range(3):
+        episode(i)
+    caplog.set_level("WARNING")
+    with jax.log_compiles():
+        for i in range(3, 10):
+            episode(i)
+    assert not [r for r in caplog.records if "ompil" in r.getMessage()], [r.getMessage() for r in caplog.records]
+    assert watch.status()["episodes"] == 10

@@ -29,7 +29,7 @@ from openpi_hooks.small_models import tiny  # noqa: E402
 from safe_jax.method import monitor as monitor_lib  # noqa: E402
 from safe_jax.shared import wire  # noqa: E402
 
-pytestmark = pytest.mark.openpi
+pytestmark = [pytest.mark.openpi, pytest.mark.slow]
 
 CASES = int(os.environ.get("SAFE_JAX_FUZZ_CASES", "5000"))
 PROBE_EVERY = 250

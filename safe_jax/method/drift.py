@@ -83,14 +83,16 @@ def tie_break(key: jax.Array, n: int | Int[ArrayLike, ""]) -> Float[Array, ""]:
 
 
 def pvalue(before: Float[ArrayLike, " k"], z: float | Float[ArrayLike, ""], theta: float | Float[ArrayLike, ""]
-           ) -> Float[Array, ""]:
+           ) -> float:
     """The smoothed conformal p-value of ``z`` against every statistic before it (the reference, then the
-    stream's earlier episodes): the one-episode form of :func:`conformal_pvalues`."""
-    before = jnp.asarray(before, jnp.float32)
-    z = jnp.asarray(z, jnp.float32)
-    above = jnp.sum(before > z)
-    ties = jnp.sum(before == z) + 1
-    return (above + jnp.asarray(theta, jnp.float32) * ties) / (before.shape[0] + 1)
+    stream's earlier episodes): the one-episode form of :func:`conformal_pvalues`, with its float32 arithmetic.
+    On the host (numpy), not jnp: ``before`` grows by one each episode, and an eager jnp op compiles (and keeps)
+    a program for every new length."""
+    before = np.asarray(before, np.float32)
+    z = np.float32(z)
+    above = np.float32(np.count_nonzero(before > z))
+    ties = np.float32(np.count_nonzero(before == z) + 1)
+    return float((above + np.float32(theta) * ties) / np.float32(before.size + 1))
 
 
 def _eps() -> jax.Array:
