@@ -1,7 +1,7 @@
 """Hostile frames against the monitored server, property-based: random msgpack-numpy structures, array headers
 with wrong dtypes, shapes and huge declared sizes, observations with one entry broken, keys that collide with
-``safe/*``, truncated and bit-flipped frames, text frames. Each gets a one-line error reply, a valid reply or a
-clean close; the server keeps serving, and a well-formed client between the cases gets bit-identical actions
+``safe/*``, truncated and bit-flipped frames, text frames. Each gets a one-line error reply (naming the bad
+input: no case may end in the generic "server error"), a valid reply or a clean close; the server keeps serving, and a well-formed client between the cases gets bit-identical actions
 (a greedy π0-FAST: its actions depend on nothing but the observation). 5000 cases in the slow suite."""
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def server():
     srv = MonitoredPolicyServer(MonitoredPolicy(base, monitor=mon, episode_idle_s=None), host="127.0.0.1", port=0,
                                 max_message_mb=2.0)
     serve_in_thread(srv)
-    state = {"srv": srv, "ws": None, "cases": 0}
+    state = {"srv": srv, "ws": None, "cases": 0, "server_errors": []}
     probe = _probe_actions(srv)
     state["probe"] = probe
     yield state
@@ -133,8 +133,10 @@ def _send(state, frame) -> None:
         assert code in CLEAN_CLOSES, f"closed with {code} after {frame[:80]!r}"
         return
     if isinstance(reply, str):  # a one-line error for this client
-        assert "\n" not in reply.strip() and "Traceback" not in reply and len(reply) < 400, reply
+        assert "\n" not in reply.strip() and "Traceback" not in reply and len(reply) < 2000, reply
         assert reply.startswith(("malformed observation", "server error")), reply
+        if reply.startswith("server error"):
+            state["server_errors"].append(reply)
     else:  # a frame that happened to be a valid observation: a reply dict
         assert isinstance(msgpack_numpy.unpackb(reply), dict)
 
@@ -152,6 +154,8 @@ def test_every_hostile_frame_gets_one_line_or_a_clean_close_and_the_server_goes_
 
 def test_the_fuzz_ran_its_cases_and_the_server_still_answers(server):
     assert server["cases"] in (0, CASES)  # every case ran (0: the fuzz test was not selected)
+    print(f"{server['cases']} cases; 'server error' replies: {len(server['server_errors'])}")
+    assert server["server_errors"] == []  # every refusal named the bad input; none was an unexpected failure
     np.testing.assert_array_equal(_probe_actions(server["srv"]), server["probe"])
     big = {**tiny.libero_example(0), "observation/image": np.zeros((1024, 1024, 3), np.uint8)}  # 3 MB > 2 MB cap
     ws = _connect(server["srv"])

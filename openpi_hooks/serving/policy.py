@@ -47,6 +47,7 @@ from openpi_hooks.serving.replies import Replies, public_detector_metadata
 from openpi_hooks.serving.request_checks import (
     InputSignature,
     ObservationError,
+    check_keys,
     check_request,
     prompt_of,
     transform_inputs,
@@ -234,6 +235,7 @@ class MonitoredPolicy(_policy.BasePolicy):
     def _infer(self, obs, session: Session, noise, arrived: float) -> dict:
         if not isinstance(obs, dict):
             raise ObservationError(f"observation must be a dict, got {type(obs).__name__}")
+        check_keys(obs)
         request = {k: obs[k] for k in wire.REQUEST_KEYS if k in obs}
         check_request(request)
         obs = {k: v for k, v in obs.items() if not wire.is_safe_key(k)}

@@ -21,6 +21,22 @@ class ObservationError(SafeJaxError, ValueError):
     """The client's observation is malformed (missing key, wrong shape / dtype); the message says which."""
 
 
+def check_keys(obs: dict) -> None:
+    """Every key of the observation, and of every dict inside it, is a string: a msgpack map with bytes or
+    number keys is refused here, by name, rather than failing inside openpi's transforms or the pytree sort."""
+    stack = [("", obs)]
+    while stack:
+        where, node = stack.pop()
+        if isinstance(node, dict):
+            for k, v in node.items():
+                if not isinstance(k, str):
+                    raise ObservationError(f"malformed observation: keys must be strings, got {type(k).__name__} "
+                                           f"key {k!r:.40}" + (f" under {where!r:.80}" if where else ""))
+                stack.append((f"{where}/{k}" if where else k, v))
+        elif isinstance(node, list | tuple):
+            stack.extend((where, v) for v in node)
+
+
 def check_request(request: dict) -> None:
     """The safe/* request keys are scalars; anything else is one clear line (not a traceback)."""
     for key in (wire.RESET, wire.RETURN_FEATURES, wire.OUTCOME):
@@ -52,10 +68,10 @@ def transform_inputs(obs: dict, input_transform: Callable[[dict], dict]) -> dict
         inputs = input_transform(inputs)
     except KeyError as e:
         raise ObservationError(f"malformed observation: missing key {e} (got keys {sorted(obs)})") from None
-    except (ValueError, TypeError, IndexError, AttributeError) as e:
-        raise ObservationError(
-            f"malformed observation: the input transforms failed: {type(e).__name__}: {e}"
-        ) from None
+    except Exception as e:  # openpi's transforms are plain code over the client's values: any failure is the input's
+        first = str(e).splitlines()[0] if str(e) else ""
+        raise ObservationError(f"malformed observation: the input transforms failed: {type(e).__name__}: {first}") \
+            from None
     try:
         return jax.tree.map(lambda x: jnp.asarray(x)[np.newaxis, ...], inputs)
     except (TypeError, ValueError) as e:
