@@ -1,8 +1,9 @@
 """Hostile frames against the monitored server, property-based: random msgpack-numpy structures, array headers
 with wrong dtypes, shapes and huge declared sizes, observations with one entry broken, keys that collide with
-``safe/*``, truncated and bit-flipped frames, text frames. Each gets a one-line error reply (naming the bad
-input: no case may end in the generic "server error"), a valid reply or a clean close; the server keeps serving, and a well-formed client between the cases gets bit-identical actions
-(a greedy π0-FAST: its actions depend on nothing but the observation). 5000 cases in the slow suite."""
+``safe/*``, truncated and bit-flipped frames, text frames. Each gets a one-line error reply naming the bad input
+(no case may end in the generic "server error"), a valid reply or a clean close; the server keeps serving, and a
+well-formed client between the cases gets bit-identical actions (a greedy π0-FAST: its actions depend on nothing
+but the observation). 5000 cases in the slow suite."""
 
 from __future__ import annotations
 
