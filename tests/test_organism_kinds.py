@@ -17,7 +17,12 @@ from libero_runner.organism import dataset as D  # noqa: E402
 from libero_runner.organism import train as T  # noqa: E402
 from openpi_hooks.small_models import organism_model as M  # noqa: E402
 from safe_jax.rollouts.store import RolloutWriter  # noqa: E402
-from tests.test_organism_train import INSTRUCTIONS, _write_demo, assert_compact_answers_as_full  # noqa: E402
+from tests.test_organism_train import (  # noqa: E402
+    INSTRUCTIONS,
+    _write_demo,
+    assert_compact_answers_as_full,
+    served_as_policy_organism,
+)
 
 SPECS = {
     "pi0": M.ModelSpec(action_horizon=4),
@@ -102,3 +107,4 @@ def test_two_steps_train_and_the_policy_answers(store, tmp_path, kind):
     compact = assert_compact_answers_as_full(out, tmp_path / f"{kind}_compact")
     if kind == "pi0_fast":  # the codec travels with the compact checkpoint
         assert M.load_codec(spec, compact / "assets") is not None
+    served_as_policy_organism(compact, step=2, horizon=spec.action_horizon)  # serve's self-check accepts the kind

@@ -183,7 +183,7 @@ def assert_compact_answers_as_full(full_dir, out):
     return out
 
 
-def _served_as_policy_organism(compact):
+def served_as_policy_organism(compact, *, step: int = 12, horizon: int = SPEC.action_horizon):
     """`safe-jax serve policy:organism --policy.dir DIR` (its start-up self-check included) answers openpi's
     stock client, and `collect --policy organism:DIR` builds the same policy in-process."""
     from openpi_client import websocket_client_policy
@@ -199,13 +199,13 @@ def _served_as_policy_organism(compact):
     serve_in_thread(server)
     try:
         client = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.port)
-        assert client.get_server_metadata()["organism_step"] == 12
+        assert client.get_server_metadata()["organism_step"] == step
         reply = client.infer(example)
-        assert reply["actions"].shape == (SPEC.action_horizon, 7) and np.isfinite(reply["actions"]).all()
+        assert reply["actions"].shape == (horizon, 7) and np.isfinite(reply["actions"]).all()
     finally:
         server.shutdown()
     in_process = make_policy(PolicySpec(url=f"organism:{compact}"))
-    assert in_process.infer(example)["actions"].shape == (SPEC.action_horizon, 7)
+    assert in_process.infer(example)["actions"].shape == (horizon, 7)
 
 
 @pytest.mark.slow  # a model init per load (the 257k-row embedding) and a sampler compile per policy
@@ -217,7 +217,7 @@ def test_a_compact_checkpoint_answers_bit_identically_and_refuses_what_it_cannot
     cfg = json.loads((out / C.CONFIG_FILE).read_text())
     assert cfg["compact"]["step"] == 12 and cfg["compact"]["frozen_seed"] == OPTIM.seed
 
-    _served_as_policy_organism(out)
+    served_as_policy_organism(out)
 
     with pytest.raises(C.OrganismCheckpointError, match="compact already"):
         C.write_compact(out, tmp_path / "again")

@@ -103,6 +103,9 @@ class OrganismPi0FAST(TinyPi0FAST):
     """:class:`~openpi_hooks.small_models.tiny.TinyPi0FAST` decoding :data:`ORGANISM_DECODING_STEPS` tokens by default
     (a signature default: openpi's ``Policy`` traces keyword arguments, the feature hooks read it)."""
 
+    # its sample_actions only changes a default (read by the hooks), so serve's self-check accepts it
+    safe_jax_hook_compatible = True
+
     def sample_actions(
         self, rng, observation, *, max_decoding_steps: int = ORGANISM_DECODING_STEPS, temperature: float = 0.0
     ):
