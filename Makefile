@@ -9,6 +9,10 @@ OPENPI_DIST ?= rlinf-openpi==0.1.1
 # CPU wheel; a plain `torch` requirement would otherwise pull a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
 PYTEST_ARGS ?=
+# Test worker processes (pytest-xdist); each holds its own openpi, JAX and simulator (2-4 GB), so the
+# default is the core count this project is measured on, not `auto`. 0 runs the suite in this process.
+TEST_WORKERS ?= 2
+XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
 
 export JAX_PLATFORMS ?= cpu
 export MUJOCO_GL ?= egl
@@ -47,14 +51,14 @@ demo: $(VENV)/.core
 
 # Everything, the slow end-to-end tests included (what CI runs); a lint error fails it too.
 test: $(VENV)/.all lint
-	$(BIN)/python -m pytest -m "slow or not slow" --durations=15 $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -m "slow or not slow" $(XDIST) --durations=25 $(PYTEST_ARGS)
 
 lint: $(VENV)/.all
 	$(BIN)/ruff check .
 
 # The default run without the slow end-to-end tests (the development loop).
 test-fast: $(VENV)/.all
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(XDIST) $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) runs .cache

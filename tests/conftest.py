@@ -95,3 +95,26 @@ def _release_compiled_programs():
     if "jax" in sys.modules:
         sys.modules["jax"].clear_caches()
         gc.collect()
+
+
+# ------------------------------------------------------------------------ two workers (pytest-xdist)
+# `make test` runs the suite on two worker processes with ``--dist loadgroup``. Each test module is one
+# group, so its module-scoped fixtures (tiny policies, trained detectors) are built once, in one worker.
+# Modules that each start a local Ray instance share a group, so two Ray instances never run at once.
+# The modules that take longest go first, so the two workers finish close together instead of one
+# running the longest module alone at the end.
+SHARED_GROUPS = {"test_libero_ray": "ray", "test_search_ray": "ray"}
+LONGEST_FIRST = ("test_server_kill9", "test_libero_ray", "test_search_ray", "test_libero_e2e", "test_failure_modes",
+                 "test_organism_train", "test_organism_kinds", "test_wire_fuzz", "test_libero_collect")
+
+
+def pytest_collection_modifyitems(config, items):
+    def module_of(item) -> str:
+        return item.module.__name__.rsplit(".", 1)[-1] if getattr(item, "module", None) else item.nodeid
+
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            name = module_of(item)
+            item.add_marker(pytest.mark.xdist_group(SHARED_GROUPS.get(name, name)))
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(module_of(item), len(rank)))  # stable: file order otherwise
