@@ -139,7 +139,8 @@ def bench_model(kind: Kind, args: Args, progress=None) -> dict:
     if param_dtype == "auto":
         param_dtype = "float32" if jax.default_backend() == "cpu" else "bfloat16"
     compute_dtype = None if args.compute_dtype == "auto" else args.compute_dtype
-    if args.compute_dtype == "auto" and kind == "pi0_fast" and param_dtype == "float32":
+    fast = kind not in FLOW  # a π0-FAST loop: its own sizes, dtype and vmap baseline
+    if args.compute_dtype == "auto" and fast and param_dtype == "float32":
         compute_dtype = "float32"
     model, cfg = make_model(kind, args.size, args.seed, param_dtype, compute_dtype if args.size == "full" else None)
     jax.block_until_ready(nnx.state(model))
@@ -191,7 +192,7 @@ def bench_model(kind: Kind, args: Args, progress=None) -> dict:
         for k in ks:
             programs[f"samples_k{k}"] = jax.jit(lambda st, r, o, k=k: hook_features.sample_k(
                 kind, nnx.merge(graphdef, st), r, o, k, k_kwargs, temperature))
-        if k_max and args.vmap_baseline and kind == "pi0_fast":
+        if k_max and args.vmap_baseline and fast:
             programs[f"samples_k{k_max}_vmap"] = jax.jit(lambda st, r, o: hook_features.sample_k_vmapped(
                 kind, nnx.merge(graphdef, st), r, o, k_max, k_kwargs, temperature))
         # compiled once here, timed below; the HLO says what of the prefix each program holds
@@ -251,7 +252,7 @@ def bench_model(kind: Kind, args: Args, progress=None) -> dict:
                           "compile_plain_s": compile_plain_s, "first_call_s": dict(first_call_s),
                           "prefix_len": prefix_len, "prefix_check": prefix_check})
         sanity = check_outputs(kind, exes["plain"](state, rng, obs), feat_step(state, rng, obs, None, None)[0])
-        if k_max and kind == "pi0_fast" and f"samples_k{k_max}_vmap" in exes:
+        if k_max and fast and f"samples_k{k_max}_vmap" in exes:
             new, old = exes[f"samples_k{k_max}"](state, rng, obs), exes[f"samples_k{k_max}_vmap"](state, rng, obs)
             sanity["batched_equals_vmapped_tokens"] = bool(np.array_equal(np.asarray(new), np.asarray(old)))
         timings = common.interleaved(fns, warmup=args.warmup, reps=args.reps)

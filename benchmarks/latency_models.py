@@ -6,15 +6,16 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Literal
 
 import flax.nnx as nnx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-Kind = Literal["pi0", "pi05", "pi0_fast"]
-FLOW = ("pi0", "pi05")  # flow-matching kinds (π0.5 runs π0's sampler)
+from openpi_hooks.models import kinds
+
+Kind = kinds.StockName
+FLOW = tuple(n for n in kinds.STOCK_NAMES if isinstance(kinds.get(n), kinds.FlowKind))  # π0.5 runs π0's sampler
 
 # elements drawn at once: a 1.2 G-element Gemma MLP weight in one draw needs > 20 GB of f32 temporaries
 _RNG_CHUNK = 1 << 24
@@ -36,16 +37,20 @@ def _normal(key, shape, dtype, std):
 def make_model(kind: Kind, size: str, seed: int, param_dtype: str, compute_dtype: str | None = None):
     """(model, config). Full size: openpi's default config (its ``dtype`` set to ``compute_dtype`` when
     given), random weights in ``param_dtype``."""
-    from openpi_hooks.small_models import tiny
-
-    if size == "tiny":
-        return {"pi0": tiny.make_tiny_pi0, "pi05": tiny.make_tiny_pi05, "pi0_fast": tiny.make_tiny_pi0_fast}[kind](seed)
+    from openpi.models import model as _model
     from openpi.models import pi0_config, pi0_fast
 
+    from openpi_hooks.small_models import tiny
+
+    model_type = kinds.get(kind).openpi_model_type()
+    if size == "tiny":
+        return {_model.ModelType.PI0: tiny.make_tiny_pi0, _model.ModelType.PI05: tiny.make_tiny_pi05,
+                _model.ModelType.PI0_FAST: tiny.make_tiny_pi0_fast}[model_type](seed)
     # π0.5 as pi05_libero configures it (action horizon 10, state not in the prompt)
-    cfg = {"pi0": lambda: pi0_config.Pi0Config(),
-           "pi05": lambda: pi0_config.Pi0Config(pi05=True, action_horizon=10, discrete_state_input=False),
-           "pi0_fast": lambda: pi0_fast.Pi0FASTConfig()}[kind]()
+    cfg = {_model.ModelType.PI0: lambda: pi0_config.Pi0Config(),
+           _model.ModelType.PI05: lambda: pi0_config.Pi0Config(pi05=True, action_horizon=10,
+                                                               discrete_state_input=False),
+           _model.ModelType.PI0_FAST: lambda: pi0_fast.Pi0FASTConfig()}[model_type]()
     if compute_dtype is not None:
         cfg = dataclasses.replace(cfg, dtype=compute_dtype)
     abstract = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))

@@ -3,8 +3,9 @@
 
 Import cycles and imports against the arrows (every ``import`` of the three packages, at module
 level or inside a function, is an edge to the project module it names), the largest modules,
-function-level imports, array types defined more than once, and README lines. The order the
-arrows follow is :data:`ORDER`; ``tests/test_house.py`` holds the rules to it.
+function-level imports, array types defined more than once, README lines, and the files a change
+scenario touches (a new model kind: :func:`model_kind_files`). The order the arrows follow is
+:data:`ORDER`; ``tests/test_house.py`` holds the rules to it.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ ORDER = ("safe_jax", "safe_jax.shared", "safe_jax.rollouts", "safe_jax.method", 
          "openpi_hooks.small_models", "openpi_hooks.serving", "libero_runner", "libero_runner.commands",
          "libero_runner.sim", "libero_runner.collection", "libero_runner.organism")
 ARRAY_KINDS = {"Float", "Int", "Bool", "Shaped", "Num", "Integer", "UInt"}
+MODEL_KINDS = ("pi0", "pi05", "pi0_fast")  # openpi's ModelType values: the names a kind-specific choice spells
 
 
 def project_files(root: Path) -> dict[str, Path]:
@@ -114,6 +116,36 @@ def array_type_definitions(mods: dict[str, Path]) -> Counter:
     return seen
 
 
+def model_kind_files(root: Path) -> list[str]:
+    """The files a new openpi model kind touches: those of ``openpi_hooks``, ``libero_runner`` and
+    ``benchmarks`` whose code (docstrings aside) branches on a kind's name (``kind == "pi0_fast"``,
+    ``kind in ("pi0", "pi05")``) or spells a list or table of kinds (two or more kind names in one tuple,
+    list, set, dict or ``Literal``)."""
+    out = subprocess.check_output(["git", "ls-files", "openpi_hooks/*.py", "libero_runner/*.py", "benchmarks/*.py"],
+                                  cwd=root, text=True)
+
+    def names(node) -> set[str]:
+        if isinstance(node, ast.Dict):
+            node = ast.Tuple(elts=[k for k in node.keys if k is not None])
+        if isinstance(node, ast.Subscript):
+            node = node.slice
+        values = node.elts if isinstance(node, ast.Tuple | ast.List | ast.Set) else [node]
+        return {v.value for v in values if isinstance(v, ast.Constant) and v.value in MODEL_KINDS}
+
+    found = []
+    for rel in out.split():
+        path = root / rel
+        if not path.exists():
+            continue
+        branches = (isinstance(node, ast.Compare) and any(names(c) for c in (node.left, *node.comparators))
+                    for node in ast.walk(ast.parse(path.read_text())))
+        lists = (isinstance(node, ast.Tuple | ast.List | ast.Set | ast.Dict | ast.Subscript) and len(names(node)) >= 2
+                 for node in ast.walk(ast.parse(path.read_text())))
+        if any(branches) or any(lists):
+            found.append(rel)
+    return sorted(found)
+
+
 def counts(root: Path) -> dict:
     mods = project_files(root)
     graph, nested = import_graph(mods)
@@ -127,6 +159,7 @@ def counts(root: Path) -> dict:
         "function_level_imports": len(nested),
         "array_types_defined_twice": sorted(name for name, k in types.items() if k > 1),
         "readme_lines": len((root / "README.md").read_text().splitlines()),
+        "files_a_new_model_kind_touches": model_kind_files(root),
     }
 
 
@@ -164,6 +197,8 @@ def main() -> None:
     print(f"array types defined in more than one module: {len(result['array_types_defined_twice'])}",
           " ".join(result["array_types_defined_twice"]))
     print(f"README lines: {result['readme_lines']}")
+    kind_files = result["files_a_new_model_kind_touches"]
+    print(f"files a new model kind touches (branch on or list the kinds): {len(kind_files)}", " ".join(kind_files))
 
 
 if __name__ == "__main__":

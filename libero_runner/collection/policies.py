@@ -21,6 +21,7 @@ from typing import Annotated, Any, Protocol
 import numpy as np
 import tyro
 
+from openpi_hooks.models import kinds
 from safe_jax.shared import wire
 from safe_jax.shared.acting_options import DEFAULT_RULE, OnFlag, ResampleRule
 from safe_jax.shared.errors import SafeJaxError
@@ -123,10 +124,9 @@ def make_policy(spec: PolicySpec) -> Policy:
         return _in_process_policy(spec, tiny=url[len("tiny:"):])
     if url.startswith("organism:"):
         return _in_process_policy(spec, organism=url[len("organism:"):])
-    raise ValueError(
-        f"unknown policy {url!r}: use ws://host:port, 'random', 'zero', 'tiny:pi0', 'tiny:pi05', 'tiny:pi0_fast', "
-        "'organism:DIR', or --policy.config/--policy.dir"
-    )
+    tiny = ", ".join(f"'tiny:{name}'" for name in kinds.STOCK_NAMES)
+    raise ValueError(f"unknown policy {url!r}: use ws://host:port, 'random', 'zero', {tiny}, 'organism:DIR', or "
+                     "--policy.config/--policy.dir")
 
 
 def _in_process_policy(spec: PolicySpec, *, checkpoint: tuple[str, str] | None = None, tiny: str | None = None,
@@ -135,8 +135,9 @@ def _in_process_policy(spec: PolicySpec, *, checkpoint: tuple[str, str] | None =
     from openpi_hooks.serving import serve
 
     if tiny is not None:
-        if tiny not in ("pi0", "pi05", "pi0_fast"):
-            raise ValueError(f"unknown tiny model {tiny!r}; expected tiny:pi0, tiny:pi05 or tiny:pi0_fast")
+        if tiny not in kinds.STOCK_NAMES:
+            raise ValueError(f"unknown tiny model {tiny!r}; expected " + " or ".join(
+                ", ".join(f"tiny:{name}" for name in kinds.STOCK_NAMES).rsplit(", ", 1)))
         which = serve.Tiny(model=tiny)
     elif organism is not None:
         which = serve.Organism(dir=Path(organism))

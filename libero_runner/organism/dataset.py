@@ -107,7 +107,7 @@ def load_training_set(
         norm_stats = _model_lib.compute_norm_stats(
             np.concatenate([s["state"] for _, s in raw]), np.concatenate([s["actions"] for _, s in raw])
         )
-    fast = spec.kind == "pi0_fast"
+    fast = spec.fast
     if fast and codec is None:
         codec = _model_lib.fit_codec(spec, norm_stats, np.concatenate([s["actions"] for _, s in raw]))
     pipeline = _transforms.compose(_model_lib.input_transforms(spec, norm_stats, codec=codec))

@@ -27,11 +27,12 @@ import sys
 import threading
 import time
 
+from openpi_hooks.models import kinds
 from safe_jax.evaluation import presets
 from safe_jax.shared import atomic, output_lock
 from safe_jax.shared.errors import ConfigError, OutputBusyError, SafeJaxError
 
-KINDS = ("pi0", "pi05", "pi0_fast")
+KINDS = kinds.STOCK_NAMES  # one organism per stock model kind
 SEEN, UNSEEN = "0-6", "7-9"
 # The base suite and the LIBERO-PRO variants the v2 organism was measured on: (suite, tasks, episodes).
 SUITES = (("libero_object", "0-9", "20-39"), ("libero_object_swap", "0-9", "0-3"),

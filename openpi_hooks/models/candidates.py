@@ -7,7 +7,8 @@ up to the rounding of a batched sampler. Candidates 1..K-1 use ``split(fold_in(k
 a stream apart from the one ``--num-samples`` draws from (``fold_in(key, 1)``).
 
 Which kinds can draw K different chunks: π0 and π0.5 always (different flow noise); π0-FAST only when
-it decodes at a temperature > 0 — a greedy decode gives K copies of one chunk (:func:`cannot_sample`).
+it decodes at a temperature > 0 — a greedy decode gives K copies of one chunk (:func:`cannot_sample`). How each
+kind draws them is its adapter's (:meth:`openpi_hooks.models.kinds.ModelKind.candidates`).
 
 The sampler is vmapped over the candidates. π0's prefix (images + prompt through the VLM) does not
 depend on the noise, so it stays unbatched and runs once; only the flow loop runs K-wide. π0-FAST's
@@ -17,14 +18,12 @@ carry at every step (see :func:`openpi_hooks.models.pi0_fast_features.sample_tok
 
 from __future__ import annotations
 
-import inspect
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from openpi_hooks.models import features as hook_features
-from openpi_hooks.models import pi0_fast_features, pi0_features
+from openpi_hooks.models import kinds
 
 CANDIDATE_STREAM = 2  # fold_in constant of the extra candidates' keys
 
@@ -35,41 +34,17 @@ def candidate_keys(rng, k: int):
     return jnp.concatenate([rng[None], extra])
 
 
-def fast_temperature(model, sample_kwargs: dict[str, Any]) -> float:
-    """The temperature a π0-FAST policy decodes at: its ``sample_kwargs``' or ``sample_actions``' default."""
-    if "temperature" in sample_kwargs:
-        return float(sample_kwargs["temperature"])
-    return float(inspect.signature(type(model).sample_actions).parameters["temperature"].default)
+def cannot_sample(kind: str | kinds.ModelKind, model, sample_kwargs: dict[str, Any]) -> str:
+    """Why this policy cannot draw K different chunks ('' when it can): its kind's answer."""
+    return kinds.get(kind).cannot_sample(model, sample_kwargs)
 
 
-def cannot_sample(kind: str, model, sample_kwargs: dict[str, Any]) -> str:
-    """Why this policy cannot draw K different chunks ('' when it can)."""
-    if kind == "pi0_fast" and not fast_temperature(model, sample_kwargs) > 0:
-        return ("this π0-FAST policy decodes greedily (temperature 0): its K candidates would all be the same chunk; "
-                "serve a policy whose sample_kwargs set a temperature > 0")
-    return ""
-
-
-def sample_candidates(kind: str, model, rng, observation, k: int, sample_kwargs: dict[str, Any], *,
-                      noise=None, **fast_kwargs) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """(actions [K, B, ...], raw features {key: [K, B, ...]}) of K candidates (see the module doc).
-    ``noise`` (π0/π0.5): candidate 0's flow noise [B, H, a] instead of its key's. Traceable."""
+def sample_candidates(kind: str | kinds.ModelKind, model, rng, observation, k: int, sample_kwargs: dict[str, Any],
+                      *, noise=None, **options) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """(actions [K, B, ...], raw features {key: [K, B, ...]}) of K candidates (see the module doc), drawn by the
+    kind's :meth:`~openpi_hooks.models.kinds.ModelKind.candidates`. ``noise`` (π0/π0.5): candidate 0's flow
+    noise [B, H, a] instead of its key's. Traceable."""
     if not isinstance(k, int) or k < 2:
         raise ValueError(f"k must be a Python int >= 2 (static), got {k!r}")
-    keys = candidate_keys(rng, k)
     kw = {key: v for key, v in sample_kwargs.items() if key != "noise"}
-    if kind in hook_features.FLOW_KINDS:
-        batch = observation.state.shape[0]
-        shape = (batch, model.action_horizon, model.action_dim)
-        # the draw pi0_features makes from a key, made here so candidate 0 can take the caller's noise
-        noises = jax.vmap(lambda key: jax.random.normal(key, shape))(keys)
-        if noise is not None:
-            noises = noises.at[0].set(jnp.asarray(noise, noises.dtype))
-        return jax.vmap(
-            lambda n: pi0_features.sample_actions_with_features(model, None, observation, noise=n, **kw)
-        )(noises)
-    if noise is not None:
-        raise ValueError("noise= is only understood by π0 / π0.5 models")
-    return jax.vmap(
-        lambda key: pi0_fast_features.sample_actions_with_features(model, key, observation, **kw, **fast_kwargs)
-    )(keys)
+    return kinds.get(kind).candidates(model, candidate_keys(rng, k), observation, kw, noise=noise, **options)

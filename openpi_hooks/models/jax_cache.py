@@ -5,7 +5,8 @@ persistent cache (``JAX_COMPILATION_CACHE_DIR``) runs its ``lax.while_loop`` zer
 tokens come back all zero — while a fresh compile of the same program is correct. π0's loop is
 unaffected. The trigger is a loop condition reading a value computed from the decoded tokens
 (openpi's ``all_eos`` early stop); a condition on the step counter alone is unaffected. Programs
-that contain that loop are therefore compiled with the cache bypassed on CPU.
+that contain that loop are therefore compiled with the cache bypassed on CPU: a kind declares it
+(``fresh_compile_on_cpu`` of its adapter, :mod:`openpi_hooks.models.kinds`).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import contextlib
 
 import jax
 from jax._src import compilation_cache as _cc  # reset_cache: no public equivalent
+
+from openpi_hooks.models import kinds
 
 
 @contextlib.contextmanager
@@ -29,6 +32,6 @@ def persistent_cache_disabled():
         _cc.reset_cache()
 
 
-def needs_fresh_compile(kind: str) -> bool:
+def needs_fresh_compile(kind: str | kinds.ModelKind) -> bool:
     """Whether a program of this model kind must bypass the persistent cache on this backend."""
-    return kind == "pi0_fast" and jax.default_backend() == "cpu"
+    return kinds.get(kind).fresh_compile_on_cpu and jax.default_backend() == "cpu"

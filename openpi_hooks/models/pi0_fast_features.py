@@ -21,7 +21,8 @@ and the token's uncertainty.
   decoded position, text tokens included, as the authors do; the full logits ``[n, V]`` are not.
 
 The sampled tokens follow the same op sequence as openpi's loop, so they are identical for the same RNG.
-Feature axes: ``("token",)`` then width.
+Feature axes: ``("token",)`` then width (its sources ``pi0fast/encoded`` and ``pi0fast/pre_logits``:
+:mod:`openpi_hooks.models.kinds`).
 """
 
 from __future__ import annotations
@@ -37,8 +38,6 @@ from openpi.models import pi0_fast as _pi0_fast
 from openpi_hooks.models import guards
 from openpi_hooks.models.fast_token_stats import action_stats, token_stats, vocab_size
 
-SOURCES = {"encoded": "pi0fast/encoded", "pre_logits": "pi0fast/pre_logits"}
-AXES = ("token",)
 ACTION_STATS = ("action_top_logprob", "action_entropy")  # raw keys added when an action_vocab is given
 # Shapes (jaxtyping; b batch, k samples, n decoding steps, v vocabulary, w width, s KV-cache length). Named
 # here rather than inline: ruff reads a string inside an annotation as a forward reference (F722).

@@ -8,7 +8,8 @@ an ``nnx.Variable`` inside the loop is not possible (flax 0.10.2 raises ``Unexpe
 ``jax.debug.callback`` costs a host round trip per call. The arithmetic on ``x_t`` and ``time`` is the
 same sequence of ops as openpi's, so the actions are bit-identical for the same RNG / noise.
 
-Feature axes (for :class:`safe_jax.rollouts.features.FeatureSpec`): ``("diff", "hori")`` then width.
+Feature axes (for :class:`safe_jax.rollouts.features.FeatureSpec`): ``("diff", "hori")`` then width; the sources
+that name this tensor (``pi0/pre_velocity``, ``pi05/pre_velocity``) are the kinds' (:mod:`openpi_hooks.models.kinds`).
 """
 
 from __future__ import annotations
@@ -22,9 +23,6 @@ from openpi.models import pi0 as _pi0
 
 from openpi_hooks.models import guards
 
-SOURCE = "pi0/pre_velocity"
-SOURCE_PI05 = "pi05/pre_velocity"  # the same tensor of a π0.5: the expert output after its adaRMS final norm
-AXES = ("diff", "hori")
 # Shapes (jaxtyping; b batch, h action horizon, a action dim, s flow steps, w width). Named here: ruff reads a
 # string inside an annotation as a forward reference (F722).
 Rng = Key[Array, ""]

@@ -13,62 +13,29 @@ candidate's score. Without candidates the step is the plain one, op for op.
 
 from __future__ import annotations
 
-import inspect
-from typing import Any, Literal
+from typing import Any
 
 import flax.nnx as nnx
 import jax
 import jax.numpy as jnp
 
 from openpi_hooks.models import candidates as candidate_lib
-from openpi_hooks.models import fast_token_stats, guards, jax_cache, pi0_fast_features
 from openpi_hooks.models import features as hook_features
+from openpi_hooks.models import jax_cache, kinds
 from safe_jax.method import acting
 from safe_jax.shared.acting_options import DEFAULT_RULE, ResampleRule
 
-EntropyVocab = Literal["full", "action"] | tuple[int, int]
+EntropyVocab = kinds.EntropyVocab
 
 
-def sampling_kwargs(model, kind: str, sample_kwargs: dict) -> dict:
-    """``sample_kwargs`` with the static sampling sizes filled from the model's own ``sample_actions``
-    defaults, so the feature sampler runs exactly what ``Policy.infer`` would (a subclass may change them)."""
-    name = "num_steps" if kind in hook_features.FLOW_KINDS else "max_decoding_steps"
-    if name not in sample_kwargs:
-        default = inspect.signature(type(model).sample_actions).parameters[name].default
-        if not isinstance(default, int):
-            raise guards.OpenpiVersionError(f"{type(model).__name__}.sample_actions has no int default for {name}")
-        sample_kwargs[name] = default
-    for k in ("num_steps", "max_decoding_steps"):
-        if k in sample_kwargs and not isinstance(sample_kwargs[k], int):
-            sample_kwargs[k] = int(sample_kwargs[k])
-    return sample_kwargs
-
-
-def fast_kwargs(model, kind: str, output_transform, entropy_vocab: EntropyVocab) -> dict:
-    """The π0-FAST token statistics' options (none for a flow model): the entropy's vocabulary range and
-    the action-id range of the softmax statistics of ``--baselines-as official`` (None: no FAST tokenizer
-    found in the output transforms)."""
-    if kind != "pi0_fast":
-        return {}
-    vocab_size = fast_token_stats.vocab_size(model)
-    if entropy_vocab == "full":
-        entropy_range = None
-    elif entropy_vocab == "action":
-        entropy_range = fast_token_stats.fast_action_vocab(vocab_size)
-    else:
-        lo, hi = entropy_vocab
-        entropy_range = int(lo), int(hi)
-    return {"entropy_vocab": entropy_range,
-            "action_vocab": fast_token_stats.action_vocab_of(output_transform, vocab_size)}
-
-
-def detector_fit(monitor, feature_set: hook_features.FeatureSet, kind: str) -> tuple[hook_features.FeatureSet, str]:
+def detector_fit(monitor, feature_set: hook_features.FeatureSet) -> tuple[hook_features.FeatureSet, str]:
     """The feature set extended by the detector's feature, and a static reason the detector cannot run
     on this model ('' when it can)."""
     try:
         feature_set = feature_set.with_name(monitor.feature_name)
     except ValueError as e:
-        return feature_set, f"detector reads {monitor.feature_name!r}, which this {kind} model cannot produce: {e}"
+        return feature_set, (f"detector reads {monitor.feature_name!r}, which this {feature_set.kind} model cannot "
+                             f"produce: {e}")
     dim = feature_set.dims()[hook_features.FeatureSpec.parse(monitor.feature_name).name]
     if dim != monitor.feature_dim:
         return feature_set, (f"detector expects {monitor.feature_name!r} of dim {monitor.feature_dim}, "
@@ -82,11 +49,13 @@ def detector_fit(monitor, feature_set: hook_features.FeatureSet, kind: str) -> t
 
 
 class FusedStep:
-    """``monitor``: the detector to run in the step (None: features only); ``flag_on_error``: the flag of
+    """``kind``: the model's kind (its name or adapter, :mod:`openpi_hooks.models.kinds`); ``sample_kwargs`` and
+    ``sampler_options``: its sampler's (the adapter's ``sampling_kwargs`` and ``sampler_options``); ``monitor``:
+    the detector to run in the step (None: features only); ``flag_on_error``: the flag of
     a call whose feature is not finite or whose score is invalid; ``candidates``: K chunks to choose from
     by ``resample_rule`` (0: the plain step; K >= 2 needs a monitor)."""
 
-    def __init__(self, model, *, kind: str, sample_kwargs: dict, fast_kwargs: dict,
+    def __init__(self, model, *, kind: str | kinds.ModelKind, sample_kwargs: dict, sampler_options: dict,
                  feature_set: hook_features.FeatureSet, num_samples: int, temperature: float, monitor,
                  flag_on_error: bool, candidates: int = 0,
                  resample_rule: ResampleRule = DEFAULT_RULE):
@@ -94,9 +63,9 @@ class FusedStep:
             raise ValueError(f"candidates needs a monitor and K >= 2, got K={candidates}, monitor={monitor}")
         self.candidates = candidates
         self.resample_rule = resample_rule
-        self.kind = kind
+        self.kind = kinds.get(kind)
         self.sample_kwargs = sample_kwargs
-        self.fast_kwargs = fast_kwargs
+        self.sampler_options = sampler_options
         self.feature_set = feature_set
         self.num_samples = num_samples
         self.temperature = temperature
@@ -107,8 +76,8 @@ class FusedStep:
         self._compiled: set[bool] = set()
 
     def __call__(self, rng, observation, monitor_params, monitor_state, noise=None) -> tuple[dict, Any]:
-        """The jitted step on the model's state; a π0-FAST program's first compile bypasses the
-        persistent cache on CPU (see :mod:`openpi_hooks.models.jax_cache`)."""
+        """The jitted step on the model's state; the first compile of a kind that declares the quirk (π0-FAST)
+        bypasses the persistent cache on CPU (see :mod:`openpi_hooks.models.jax_cache`)."""
         compile_key = noise is None
         if compile_key not in self._compiled and jax_cache.needs_fresh_compile(self.kind):
             with jax_cache.persistent_cache_disabled():
@@ -124,13 +93,13 @@ class FusedStep:
             return self._traced_resample(model, rng, observation, monitor_params, monitor_state, noise)
         sample_kwargs = self.sample_kwargs if noise is None else {**self.sample_kwargs, "noise": noise}
         actions, raw = hook_features.sample_with_features(
-            self.kind, model, rng, observation, sample_kwargs, **self.fast_kwargs
+            self.kind, model, rng, observation, sample_kwargs, **self.sampler_options
         )
         aggregated = hook_features.aggregate(self.feature_set, raw)
         out = {"actions": actions, "features": {k: v[0] for k, v in aggregated.items()}}
-        if self.kind == "pi0_fast":
-            out["token"] = {k: raw[k][0] for k in ("logprob", "entropy", "mask", *pi0_fast_features.ACTION_STATS)
-                            if k in raw}
+        token = self.kind.token_outputs(raw, lambda x: x[0])
+        if token is not None:
+            out["token"] = token
         if self.num_samples:
             sample_rng = jax.random.fold_in(rng, 1)
             out["samples"] = hook_features.sample_k(
@@ -152,7 +121,7 @@ class FusedStep:
     def _traced_resample(self, model, rng, observation, monitor_params, monitor_state, noise):
         """The resample step: K candidates scored from ``monitor_state``, the chosen one's outputs."""
         actions_k, raw_k = candidate_lib.sample_candidates(
-            self.kind, model, rng, observation, self.candidates, self.sample_kwargs, noise=noise, **self.fast_kwargs
+            self.kind, model, rng, observation, self.candidates, self.sample_kwargs, noise=noise, **self.sampler_options
         )
         aggregated_k = jax.vmap(lambda raw: hook_features.aggregate(self.feature_set, raw))(raw_k)
         features_k = aggregated_k[self.monitor.feature_name][:, 0]
@@ -160,9 +129,9 @@ class FusedStep:
                                          flag_on_error=self.flag_on_error)
         chosen = acting.select_candidate(self.resample_rule, scored)
         out = {"actions": actions_k[chosen], "features": {k: v[chosen, 0] for k, v in aggregated_k.items()}}
-        if self.kind == "pi0_fast":
-            out["token"] = {k: raw_k[k][chosen, 0] for k in ("logprob", "entropy", "mask",
-                                                              *pi0_fast_features.ACTION_STATS) if k in raw_k}
+        token = self.kind.token_outputs(raw_k, lambda x: x[chosen, 0])
+        if token is not None:
+            out["token"] = token
         if self.num_samples:
             sample_rng = jax.random.fold_in(rng, 1)
             out["samples"] = hook_features.sample_k(

@@ -63,12 +63,11 @@ def check_options(mode: str, candidates: int, rule: str, *, has_detector: bool) 
         raise ConfigError(f"--on-flag {mode} needs --detector (it acts on the detector's flag)")
 
 
-def check_policy(config: OnFlagConfig, *, kind: str, model, sample_kwargs: dict[str, Any]) -> None:
-    """The check that needs the model: resample refuses a policy that cannot draw K different chunks."""
-    from openpi_hooks.models import candidates as candidate_lib  # openpi: loaded with the model, after the options
-
+def check_policy(config: OnFlagConfig, *, kind, model, sample_kwargs: dict[str, Any]) -> None:
+    """The check that needs the model: resample refuses a policy that cannot draw K different chunks (``kind``:
+    the model's :class:`~openpi_hooks.models.kinds.ModelKind`, which knows why it cannot)."""
     if config.mode == "resample":
-        why = candidate_lib.cannot_sample(kind, model, sample_kwargs)
+        why = kind.cannot_sample(model, sample_kwargs)
         if why:
             raise ConfigError(f"--on-flag resample: {why}")
 

@@ -36,7 +36,7 @@ from openpi.models import model as _model
 from openpi.policies import policy as _policy
 
 from openpi_hooks.models import features as hook_features
-from openpi_hooks.models import guards
+from openpi_hooks.models import guards, kinds
 from openpi_hooks.serving import fused_step
 from openpi_hooks.serving.drift_watch import DriftWatch
 from openpi_hooks.serving.episodes import DEFAULT_EPISODE_IDLE_S, Session, next_episode
@@ -104,21 +104,24 @@ class MonitoredPolicy(_policy.BasePolicy):
         self.base_policy = policy
         """the wrapped openpi ``Policy`` (its transforms and metadata are used as they are)"""
         model = policy._model
-        self.kind = hook_features.model_kind(model)
+        self.model_kind = kinds.for_model(model)
+        """the model's kind adapter (:mod:`openpi_hooks.models.kinds`)"""
+        self.kind = self.model_kind.name
         check_sampler(model)  # an overridden sample_actions would be silently bypassed
-        sample_kwargs = fused_step.sampling_kwargs(model, self.kind, dict(policy._sample_kwargs))
+        sample_kwargs = self.model_kind.sampling_kwargs(model, dict(policy._sample_kwargs))
         self.rng = policy._rng
         """the sampling key: each call splits it (the self-check sets it to compare with openpi)"""
         self._base_rng = policy._rng  # reseed() derives every episode's stream from it
         flag_on_error = on_monitor_error == "flag"
         self.on_monitor_error = on_monitor_error
         self.num_samples = int(num_samples)
-        fast_kwargs = fused_step.fast_kwargs(model, self.kind, policy._output_transform, entropy_vocab)
-        self.feature_set = hook_features.FeatureSet.create(self.kind, features, hook_features.feature_width(model))
+        sampler_options = self.model_kind.sampler_options(model, policy._output_transform, entropy_vocab)
+        self.feature_set = hook_features.FeatureSet.create(self.model_kind, features,
+                                                           self.model_kind.feature_width(model))
         self.monitor = monitor
         self.monitor_error = ""  # a static reason the detector cannot run on this model ("" when it can)
         if monitor is not None:
-            self.feature_set, self.monitor_error = fused_step.detector_fit(monitor, self.feature_set, self.kind)
+            self.feature_set, self.monitor_error = fused_step.detector_fit(monitor, self.feature_set)
             if self.monitor_error:
                 logger.error("detector disabled: %s (replies carry safe/error)", self.monitor_error)
         running = monitor if monitor is not None and not self.monitor_error else None
@@ -143,10 +146,10 @@ class MonitoredPolicy(_policy.BasePolicy):
         if self.on_flag.mode != "report" and running is None:
             raise ConfigError(f"--on-flag {self.on_flag.mode} needs a detector that runs on this model"
                               + (f" ({self.monitor_error})" if self.monitor_error else ""))
-        check_policy(self.on_flag, kind=self.kind, model=model, sample_kwargs=sample_kwargs)
+        check_policy(self.on_flag, kind=self.model_kind, model=model, sample_kwargs=sample_kwargs)
         self._halts = Halts(hold_for(policy._output_transform)) if self.on_flag.mode == "halt" else None
         self._step = fused_step.FusedStep(
-            model, kind=self.kind, sample_kwargs=sample_kwargs, fast_kwargs=fast_kwargs,
+            model, kind=self.model_kind, sample_kwargs=sample_kwargs, sampler_options=sampler_options,
             feature_set=self.feature_set, num_samples=self.num_samples, temperature=self.sample_temperature,
             monitor=running, flag_on_error=flag_on_error,
             candidates=self.on_flag.candidates, resample_rule=self.on_flag.rule,
@@ -244,7 +247,7 @@ class MonitoredPolicy(_policy.BasePolicy):
         signature = self.input_signature.check(inputs)
         self.rng, sample_rng = jax.random.split(self.rng)
         if noise is not None:
-            if self.kind not in hook_features.FLOW_KINDS:
+            if not self.model_kind.takes_noise:
                 raise ObservationError("noise= is only understood by π0 / π0.5 models")
             noise = jnp.asarray(noise)
             noise = noise[None] if noise.ndim == 2 else noise

@@ -1,12 +1,11 @@
 """Refuse a model class whose ``sample_actions`` the hooks would bypass: the hooked sampler re-implements
-openpi's ``Pi0`` / ``Pi0FAST`` loop, so an override in a subclass would silently not run, unless the class
-declares it hook-compatible (:data:`HOOK_COMPATIBLE`, e.g. an override that only changes a default)."""
+openpi's ``Pi0`` / ``Pi0FAST`` loop (the class its kind names: :meth:`~openpi_hooks.models.kinds.ModelKind.base_class`),
+so an override in a subclass would silently not run, unless the class declares it hook-compatible
+(:data:`HOOK_COMPATIBLE`, e.g. an override that only changes a default)."""
 
 from __future__ import annotations
 
-from openpi.models import pi0 as _pi0
-from openpi.models import pi0_fast as _pi0_fast
-
+from openpi_hooks.models import kinds
 from safe_jax.shared.errors import SafeJaxError
 
 HOOK_COMPATIBLE = "safe_jax_hook_compatible"
@@ -19,7 +18,7 @@ class SelfCheckError(SafeJaxError, RuntimeError):
 
 
 def check_sampler(model) -> None:
-    base = _pi0.Pi0 if isinstance(model, _pi0.Pi0) else _pi0_fast.Pi0FAST
+    base = kinds.for_model(model).base_class()
     for cls in type(model).__mro__:
         if cls is base:
             return

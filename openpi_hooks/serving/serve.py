@@ -39,6 +39,7 @@ from typing import Literal
 import tyro
 
 from openpi_hooks.commands import SERVE
+from openpi_hooks.models import kinds
 from openpi_hooks.serving import rerun_log
 from openpi_hooks.serving.api_key_file import read_api_key
 from openpi_hooks.serving.drift_watch import DriftWatch
@@ -86,7 +87,7 @@ class Default:
 class Tiny:
     """A random-weight tiny model of the real openpi classes with LIBERO transforms (tests, demos)."""
 
-    model: Literal["pi0", "pi05", "pi0_fast"] = "pi0"
+    model: kinds.StockName = "pi0"
     seed: int = 0
 
 

@@ -211,7 +211,7 @@ def load_policy(ckpt_dir: Path, *, step: int | None = None, seed: int = 0, num_f
         transforms=[*_default_prompt(default_prompt),
                     *_model_lib.input_transforms(spec, o.norm_stats, o.tokenizer_path, codec=o.codec)],
         output_transforms=_model_lib.output_transforms(spec, o.norm_stats, o.tokenizer_path, codec=o.codec),
-        sample_kwargs={"num_steps": num_flow_steps} if spec.kind != "pi0_fast" else {},
+        sample_kwargs={"num_steps": num_flow_steps} if not spec.fast else {},
         metadata={"organism": str(Path(ckpt_dir).resolve()), "organism_step": o.step, "organism_kind": spec.kind},
     )
     policy._rng = jax.random.key(seed)  # openpi's Policy evaluates `rng or key(0)`, which a key cannot answer

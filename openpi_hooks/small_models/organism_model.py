@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Literal
 
 import flax.nnx as nnx
 import jax
@@ -33,13 +32,13 @@ from openpi.models import pi0_fast as _pi0_fast
 from openpi.policies import libero_policy as _libero_policy
 from openpi.shared import normalize as _normalize
 
+from openpi_hooks.models import kinds
 from openpi_hooks.small_models.fast_codec import CODEC_FILE, FASTCodec
 from openpi_hooks.small_models.local_tokenizer import LocalFASTTokenizer, LocalPaligemmaTokenizer, sentencepiece_model
 from openpi_hooks.small_models.siglip_variant import SiglipVariantPi0
 from openpi_hooks.small_models.tiny import TinyPi0FAST, rerandomize_llm
 
-ModelKind = Literal["pi0", "pi05", "pi0_fast"]
-_MODEL_TYPES = {"pi0": _model.ModelType.PI0, "pi05": _model.ModelType.PI05, "pi0_fast": _model.ModelType.PI0_FAST}
+ModelKind = kinds.StockName
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,22 +64,27 @@ class ModelSpec:
     """π0-FAST: the DCT coefficients' scale before rounding"""
 
     def __post_init__(self):
-        if self.kind not in _MODEL_TYPES:
-            raise ValueError(f"unknown model kind {self.kind!r}; expected one of {sorted(_MODEL_TYPES)}")
+        if self.kind not in kinds.STOCK_NAMES:
+            raise ValueError(f"unknown model kind {self.kind!r}; expected one of {sorted(kinds.STOCK_NAMES)}")
 
     @property
     def model_type(self) -> _model.ModelType:
-        return _MODEL_TYPES[self.kind]
+        return kinds.get(self.kind).openpi_model_type()
+
+    @property
+    def fast(self) -> bool:
+        """Whether the action chunk is in the tokens (π0-FAST: a FAST codec, ``Pi0FAST``), per its kind."""
+        return kinds.get(self.kind).tokenizes_actions
 
     @property
     def quantile_norm(self) -> bool:
         """Whether states and actions are normalised by quantiles (openpi's data configs: every model
         type but π0) rather than by z-score."""
-        return self.kind != "pi0"
+        return self.model_type is not _model.ModelType.PI0
 
     def pi0_config(self) -> _pi0_config.Pi0Config:
         """The π0 / π0.5 config (``kind`` "pi0" or "pi05")."""
-        extra = {"pi05": True, "discrete_state_input": False} if self.kind == "pi05" else {}
+        extra = {"pi05": True, "discrete_state_input": False} if self.model_type is _model.ModelType.PI05 else {}
         return _pi0_config.Pi0Config(
             paligemma_variant=self.paligemma_variant,
             action_expert_variant=self.action_expert_variant,
@@ -116,7 +120,7 @@ def make_model(spec: ModelSpec, seed: int = 0):
     """A freshly initialised model of ``spec``: a ``Pi0`` (subclass that only swaps the SigLIP
     variant), or a ``Pi0FAST`` whose Gemma weights are drawn at random (openpi's start at zero)."""
     rngs = nnx.Rngs(jax.random.key(seed))
-    if spec.kind != "pi0_fast":
+    if not spec.fast:
         return SiglipVariantPi0(spec.pi0_config(), rngs=rngs, variant=spec.siglip_variant)
     model = OrganismPi0FAST(spec.fast_config(), rngs, variant=spec.siglip_variant)
     rerandomize_llm(model, jax.random.fold_in(jax.random.key(seed), 1))
@@ -150,7 +154,7 @@ def param_count_state(state) -> int:
 def tokenizer_model(spec: ModelSpec) -> Path:
     """The local sentencepiece model a fresh organism of ``spec`` tokenises its prompts with (π0-FAST's
     keeps whitespace, as its action-token round trip needs)."""
-    return sentencepiece_model(keep_whitespace=spec.kind == "pi0_fast")
+    return sentencepiece_model(keep_whitespace=spec.fast)
 
 
 def tokenizer(spec: ModelSpec, model_path: Path | None = None) -> LocalPaligemmaTokenizer:
@@ -174,7 +178,7 @@ def input_transforms(
     """Observation (and action chunk) -> model input; ``codec``: π0-FAST's, required for that kind."""
     head = [_libero_policy.LiberoInputs(model_type=spec.model_type),
             _transforms.Normalize(norm_stats, use_quantiles=spec.quantile_norm)]
-    if spec.kind == "pi0_fast":
+    if spec.fast:
         return [*head, _transforms.TokenizeFASTInputs(fast_tokenizer(spec, codec, tokenizer_path))]
     return [*head, _transforms.TokenizePrompt(tokenizer(spec, tokenizer_path)),
             _transforms.PadStatesAndActions(spec.action_dim)]
@@ -184,7 +188,7 @@ def output_transforms(
     spec: ModelSpec, norm_stats: dict, tokenizer_path: Path | None = None, *, codec: FASTCodec | None = None
 ) -> list:
     tail = [_transforms.Unnormalize(norm_stats, use_quantiles=spec.quantile_norm), _libero_policy.LiberoOutputs()]
-    if spec.kind == "pi0_fast":
+    if spec.fast:
         tok = fast_tokenizer(spec, codec, tokenizer_path)
         return [_transforms.ExtractFASTActions(tok, action_horizon=spec.action_horizon,
                                                action_dim=spec.action_dim), *tail]
@@ -218,6 +222,6 @@ def load_norm_stats(directory: Path) -> dict:
 
 def load_codec(spec: ModelSpec, assets_dir: Path) -> FASTCodec | None:
     """π0-FAST's stored codec in ``assets_dir`` (None for π0 / π0.5, or when none is stored yet)."""
-    if spec.kind != "pi0_fast" or not (Path(assets_dir) / CODEC_FILE).exists():
+    if not spec.fast or not (Path(assets_dir) / CODEC_FILE).exists():
         return None
     return FASTCodec.load(assets_dir)

@@ -41,6 +41,7 @@ from openpi.models import tokenizer as _tokenizer
 from openpi.policies import libero_policy as _libero_policy
 from openpi.policies import policy as _policy
 
+from openpi_hooks.models import kinds
 from openpi_hooks.models.jax_cache import persistent_cache_disabled  # noqa: F401  (re-exported for tests/benchmarks)
 from openpi_hooks.small_models.local_tokenizer import DEFAULT_VOCAB_SIZE as TINY_VOCAB_SIZE
 from openpi_hooks.small_models.local_tokenizer import (
@@ -248,10 +249,13 @@ class TinyFASTTokenizer(_tokenizer.FASTTokenizer):
 def make_tiny_libero_policy(
     kind: str = "pi0", *, seed: int = 0, default_prompt: str | None = None, sample_kwargs: dict | None = None
 ) -> _policy.Policy:
-    """An openpi ``Policy`` over a tiny model with the LIBERO input/output transforms of
+    """An openpi ``Policy`` over a tiny model of a stock kind with the LIBERO input/output transforms of
     ``pi0_libero`` / ``pi05_libero`` / ``pi0_fast_libero`` (no normalisation stats: random weights need none)."""
-    if kind in ("pi0", "pi05"):
-        model, cfg = make_tiny_pi0(seed) if kind == "pi0" else make_tiny_pi05(seed)
+    if kind not in kinds.STOCK_NAMES:
+        raise ValueError(f"unknown tiny model kind {kind!r}; expected one of {list(kinds.STOCK_NAMES)}")
+    model_type = kinds.get(kind).openpi_model_type()
+    if model_type is not _model.ModelType.PI0_FAST:
+        model, cfg = make_tiny_pi05(seed) if model_type is _model.ModelType.PI05 else make_tiny_pi0(seed)
         model_inputs = [
             _transforms.InjectDefaultPrompt(default_prompt),
             _transforms.ResizeImages(224, 224),
@@ -261,8 +265,7 @@ def make_tiny_libero_policy(
             _transforms.PadStatesAndActions(cfg.action_dim),
         ]
         model_outputs = []
-        model_type = cfg.model_type
-    elif kind == "pi0_fast":
+    else:
         model, cfg = make_tiny_pi0_fast(seed)
         tok = TinyFASTTokenizer(cfg.max_token_len)
         model_inputs = [
@@ -273,9 +276,6 @@ def make_tiny_libero_policy(
         model_outputs = [
             _transforms.ExtractFASTActions(tok, action_horizon=cfg.action_horizon, action_dim=cfg.action_dim)
         ]
-        model_type = _model.ModelType.PI0_FAST
-    else:
-        raise ValueError(f"unknown tiny model kind {kind!r}; expected 'pi0', 'pi05' or 'pi0_fast'")
     policy = _policy.Policy(
         model,
         transforms=[_libero_policy.LiberoInputs(model_type=model_type), *model_inputs],
