@@ -35,12 +35,11 @@ class Calibrate:
 
 
 def run(a: Calibrate) -> Path:
-    det = checkpoint.load_detector(a.detector)
+    det, batch = checkpoint.load_with_rollouts(a.detector, a.store)
     alphas = det.alphas if det.alphas is not None else np.asarray(DEFAULT_ALPHAS)
     alpha = a.alpha if a.alpha is not None else det.alpha
     if a.alpha is not None:  # before any scoring: the grid the bands are recomputed on is the checkpoint's
         conformal.calibrated_alpha(alphas, a.alpha)
-    batch = checkpoint.rollouts_for(det, a.store)
     if a.all_successes:
         rows = np.flatnonzero(batch.labels == 0)
     else:
@@ -53,7 +52,7 @@ def run(a: Calibrate) -> Path:
         raise StoreError(f"{a.store} has no successful rollouts to calibrate on"
                          + ("" if a.all_successes else " in the checkpoint's eval-seen split"))
     s = evaluate.detector_scores(det.config, det.params, batch, rows)
-    bands = conformal.calibrate(s, batch.lengths[rows], alphas, length=batch.features.shape[1])
+    bands = conformal.calibrate_successes(batch, rows, s, alphas)
     meta = dict(det.meta)
     meta["calibration"] = {"store": str(a.store), "n_successes": int(rows.size), "all_successes": a.all_successes}
     for k in ("format", "detector", "feature", "alpha", "alphas"):

@@ -64,12 +64,9 @@ def _train(a: Train) -> Path:
     split = splits.task_split(batch.task_ids, a.seed)
     t0 = time.time()
     fit = evaluate.fit_and_select(batch, split, a.model, pcfg)
-    ev = batch.subset(split.eval_seen)
     s = evaluate.detector_scores(fit.config, fit.params, batch, split.eval_seen)
-    succ = ev.labels == 0
     # the operating α is calibrated even if it is not on the grid, so the monitor can always use it
-    bands = conformal.calibrate(s[succ], ev.lengths[succ], protocol_alphas(pcfg),
-                                length=batch.features.shape[1])
+    bands = conformal.calibrate_successes(batch, split.eval_seen, s, protocol_alphas(pcfg))
     meta = {"store": str(a.store), "split": split.to_json(), "chosen": fit.chosen,
             "eval_seen_auc": float(np.nanmax(fit.grid_auc_seen)), "train_seconds": time.time() - t0,
             "epochs": a.train.epochs}

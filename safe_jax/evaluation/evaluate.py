@@ -128,13 +128,12 @@ def _finish_seed(
         scores[name] = s
         auc[name] = float(metrics.auc_at_task_horizon(s, sub.mask, sub.labels, horizon[rows]))
         auc_full[name] = float(metrics.roc_auc(metrics.max_score_until(s, sub.mask), sub.labels))
-    ev = batch.subset(split.eval_seen)
-    succ = ev.labels == 0
-    if succ.sum() < 4:
-        raise ProtocolError(f"seed {seed}: only {int(succ.sum())} successful eval-seen rollouts; CP needs >= 4")
+    n_succ = int(np.sum(batch.labels[split.eval_seen] == 0))
+    if n_succ < 4:
+        raise ProtocolError(f"seed {seed}: only {n_succ} successful eval-seen rollouts; CP needs >= 4")
     by_rule = {
-        rule: conformal.calibrate(scores["seen"][succ], ev.lengths[succ], protocol_alphas(pcfg), seed=pcfg.cp_seed,
-                                  length=batch.features.shape[1], quantile=rule)
+        rule: conformal.calibrate_successes(batch, split.eval_seen, scores["seen"], protocol_alphas(pcfg),
+                                            seed=pcfg.cp_seed, quantile=rule)
         for rule in conformal.QUANTILE_RULES
     }
     cps = {rule: {name: _cp_for(scores[name], batch.subset(rows), horizon[rows], b, pcfg)
@@ -235,6 +234,11 @@ class ProtocolResult:
     protocol: Mapping[str, Any]  # dataclasses.asdict(ProtocolConfig)
     methods: Mapping[str, MethodResult]
     artefacts: Mapping[str, tuple[SeedArtefacts, ...]]
+
+    @property
+    def alpha(self) -> float:
+        """The operating α the rows are summarised at (the protocol's)."""
+        return self.protocol["alpha"]
 
     def to_json(self) -> dict:
         return {"protocol": dict(self.protocol), "methods": {n: m.to_json() for n, m in self.methods.items()}}

@@ -108,8 +108,7 @@ def traces(store: str | os.PathLike, *, detector: str | os.PathLike | None = Non
 
 
 def _detector_traces(store: Path, detector: Path, recs: list[dict], alpha: float | None) -> list[EpisodeTrace]:
-    det = checkpoint.load_detector(detector)
-    batch = checkpoint.rollouts_for(det, store, include_errors=False)
+    det, batch = checkpoint.load_with_rollouts(detector, store, include_errors=False)
     row_of = {k: i for i, k in enumerate(batch.keys)}
     if missing := [r["key"] for r in recs if r["key"] not in row_of]:
         raise StoreError(f"episode {missing[0]} of {store} ended in an error and has no scores to show")

@@ -45,7 +45,7 @@ from safe_jax.method.checkpoint_format import (
     validate_meta,
     without_none,
 )
-from safe_jax.rollouts.store import load_rollouts
+from safe_jax.rollouts.store import RolloutBatch, load_rollouts
 from safe_jax.shared import atomic, output_lock
 from safe_jax.shared.json_types import to_json_types
 
@@ -92,6 +92,14 @@ class LoadedDetector:
     @property
     def graphdef(self):
         return det_lib.abstract_graphdef(self.config)
+
+    def fitting(self, batch: RolloutBatch, store: str | os.PathLike) -> RolloutBatch:
+        """``batch`` (``store``'s rollouts), or a :class:`CheckpointError` when its feature has another
+        dimension than this detector's input."""
+        if batch.dim != self.feature_dim:
+            raise CheckpointError(f"{store}: store feature dim {batch.dim} != detector {self.source or ''}'s "
+                                  f"{self.feature_dim}")
+        return batch
 
 
 def _read_meta(path: Path):
@@ -256,11 +264,15 @@ def _save(path: Path, config: det_lib.DetectorConfig, pure: dict, *, feature_nam
 def rollouts_for(det: LoadedDetector, store: str | os.PathLike, **load_kwargs):
     """``store``'s rollouts of the feature ``det`` expects (:func:`~safe_jax.rollouts.store.load_rollouts`), or a
     :class:`CheckpointError` when the store's feature has another dimension than the detector's input."""
-    batch = load_rollouts(store, det.feature_name, **load_kwargs)
-    if batch.dim != det.feature_dim:
-        raise CheckpointError(f"{store}: store feature dim {batch.dim} != detector {det.source or ''}'s "
-                              f"{det.feature_dim}")
-    return batch
+    return det.fitting(load_rollouts(store, det.feature_name, **load_kwargs), store)
+
+
+def load_with_rollouts(detector: str | os.PathLike, store: str | os.PathLike,
+                       **load_kwargs) -> tuple[LoadedDetector, RolloutBatch]:
+    """The detector at ``detector`` and ``store``'s rollouts of the feature it expects
+    (:func:`rollouts_for`: another dimension is a :class:`CheckpointError`)."""
+    det = load_detector(detector)
+    return det, rollouts_for(det, store, **load_kwargs)
 
 
 def load_detector(

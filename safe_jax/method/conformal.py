@@ -40,8 +40,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 import numpy as np
 
+from safe_jax.rollouts.batch import RolloutBatch
 from safe_jax.shared import checks
-from safe_jax.shared.array_types import AlphaGrid, Band, Mask, PerRollout, Scores
+from safe_jax.shared.array_types import AlphaGrid, Band, Mask, PerRollout, Rows, Scores
 from safe_jax.shared.errors import ConfigError, SafeJaxError
 
 D1_FRACTION = 0.3
@@ -230,6 +231,17 @@ def calibrate(
     k1, k2 = cp_ranks(n1, alphas), cp_ranks(n - n1, alphas)
     upper = _calibrate(y, perm, jnp.asarray(alphas), jnp.asarray(k1), jnp.asarray(k2), quantile)
     return Bands(alphas=alphas, upper=np.asarray(upper))
+
+
+def calibrate_successes(batch: RolloutBatch, rows: Rows, scores: Scores, alphas: AlphaGrid, *, seed: int = 0,
+                        quantile: QuantileRule = "authors") -> Bands:
+    """:func:`calibrate` on the successful rollouts among ``batch``'s ``rows`` (``scores``: the detector's
+    scores of ``rows``, in order), the band as long as the batch is padded: a detector calibrated on a
+    split's eval-seen successes (``train``, the protocol, ``calibrate``) or on every success of a store."""
+    rows = np.asarray(rows)
+    ok = np.asarray(batch.labels)[rows] == 0
+    return calibrate(np.asarray(scores)[ok], np.asarray(batch.lengths)[rows][ok], alphas, seed=seed,
+                     length=batch.features.shape[1], quantile=quantile)
 
 
 def extend_band(band: AnyBands, length: int) -> ExtendedBands:
