@@ -93,6 +93,9 @@ def test_a_failed_command_is_one_error_and_leaves_the_stage_not_done(tmp_path):
     rec = P.read_record(products, bad)
     assert rec["runs"][0]["rc"] == 1 and "products" not in rec
     assert P.state_of(bad, products).state == "started"  # its runs are kept; it resumes when rerun
+    # a stopped run measured part of the stage, not the whole: it is not quoted as the stage's cost
+    table = P.status_markdown([P.state_of(bad, products)])
+    assert "as bad measured" not in table and "next: bad (not measured yet; 0 min run so far" in table
 
 
 def test_one_stage_runs_at_a_time(tmp_path):

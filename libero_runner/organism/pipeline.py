@@ -71,9 +71,10 @@ class Stage:
     """what it makes under --products (committed)"""
 
     @property
-    def estimate_min(self) -> float:
+    def estimate_min(self) -> float | None:
+        """What earlier runs of the same commands took (None for a stage of no such kind)."""
         parts = self.name.split(":")
-        return ESTIMATE_MIN.get(f"{parts[0]}:{parts[-1]}", ESTIMATE_MIN[parts[0]])
+        return ESTIMATE_MIN.get(f"{parts[0]}:{parts[-1]}", ESTIMATE_MIN.get(parts[0]))
 
 
 # The feature each model's detectors are evaluated on: the paper's best aggregation for it.
@@ -277,13 +278,19 @@ def status_markdown(states: Sequence[StageState]) -> str:
         made = ", ".join(str(p) for p in s.stage.products) or "–"
         lines.append(f"| {s.stage.name} | {s.state} | {wall} | {load} | {made} |")
     nxt = next_pending(states)
+    by_name = {s.stage.name: s for s in states}
     if nxt is None:
         lines.append("\nevery stage is done" if all(s.state == "done" for s in states)
                      else "\nno stage can run now: each one left needs a stage that is not done")
     else:
-        measured = [s for s in states if s.stage.name.split(":")[0] == nxt.name.split(":")[0] and s.wall_s]
+        # only a finished stage's wall time measures a whole stage; a stopped one's runs cover part of it
+        measured = [s for s in states if s.stage.name.split(":")[0] == nxt.name.split(":")[0] and s.wall_s
+                    and s.state.startswith("done")]
         cost = (f"{measured[0].wall_s / 60:.0f} min, as {measured[0].stage.name} measured" if measured
-                else f"about {nxt.estimate_min:.0f} min (earlier runs of the same commands)")
+                else f"about {nxt.estimate_min:.0f} min (earlier runs of the same commands)" if nxt.estimate_min
+                else "not measured yet")
+        if (so_far := by_name[nxt.name].wall_s) and not by_name[nxt.name].state.startswith("done"):
+            cost += f"; {so_far / 60:.0f} min run so far, which this machine's cache may keep"
         lines.append(f"\nnext: {nxt.name} ({cost}):")
         lines += [f"  safe-jax {' '.join(argv)}" for argv in nxt.commands]
     return "\n".join(lines)
