@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from safe_jax.evaluation.report import machine
+from safe_jax.reports.evaluation_report import machine
 
 
 def load_average() -> list[float]:

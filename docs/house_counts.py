@@ -20,9 +20,9 @@ import sys
 PACKAGES = ("safe_jax", "openpi_hooks", "libero_runner")
 # lowest first: a module may import its own group and any group before it
 ORDER = ("safe_jax", "safe_jax.shared", "safe_jax.rollouts", "safe_jax.method", "safe_jax.evaluation",
-         "safe_jax.baselines", "safe_jax.commands", "openpi_hooks", "openpi_hooks.commands", "openpi_hooks.models",
-         "openpi_hooks.small_models", "openpi_hooks.serving", "libero_runner", "libero_runner.commands",
-         "libero_runner.sim", "libero_runner.collection", "libero_runner.organism")
+         "safe_jax.baselines", "safe_jax.reports", "safe_jax.commands", "openpi_hooks", "openpi_hooks.commands",
+         "openpi_hooks.models", "openpi_hooks.small_models", "openpi_hooks.serving", "libero_runner",
+         "libero_runner.commands", "libero_runner.sim", "libero_runner.collection", "libero_runner.organism")
 ARRAY_KINDS = {"Float", "Int", "Bool", "Shaped", "Num", "Integer", "UInt"}
 MODEL_KINDS = ("pi0", "pi05", "pi0_fast")  # openpi's ModelType values: the names a kind-specific choice spells
 

@@ -15,11 +15,11 @@ from safe_jax.baselines import harness, registry
 from safe_jax.commands import main as cli
 from safe_jax.evaluation import axes, evaluate, splits
 from safe_jax.evaluation.axes_input import AXES, AxesError, shifted_rollouts
-from safe_jax.evaluation.axes_markdown import to_markdown
 from safe_jax.evaluation.axes_measure import measure
 from safe_jax.evaluation.measure_options import MeasureOptions
 from safe_jax.evaluation.protocol_config import ProtocolConfig, SafeGrid
 from safe_jax.method import training
+from safe_jax.reports.axes_report import to_markdown
 from safe_jax.rollouts import store as store_lib
 from safe_jax.rollouts import synthetic
 from safe_jax.shared.json_types import to_json_types

@@ -11,13 +11,12 @@ import pytest
 
 from safe_jax.baselines import harness, registry
 from safe_jax.baselines.learned_ood import OODConfig
-from safe_jax.baselines.report import save_report
-from safe_jax.baselines.table import format_table
 from safe_jax.evaluation import metrics, splits
 from safe_jax.evaluation.measure_options import MeasureOptions
 from safe_jax.evaluation.protocol_config import DEFAULT_ALPHAS
 from safe_jax.evaluation.seed_results import SeedResult
 from safe_jax.method import conformal
+from safe_jax.reports.baselines_report import format_table, save_report
 from tests import planted
 from tests.baseline_rows import add_rows, evaluate_method
 
@@ -225,7 +224,7 @@ def test_cli_on_a_store(tmp_path):
 def test_an_operating_alpha_outside_the_grid_is_calibrated_and_reported(batch):
     """``alpha`` not in the α grid (0.01 steps): run_baselines must calibrate it, and the report
     must show that band's numbers, not the nearest calibrated one's."""
-    from safe_jax.evaluation import report
+    from safe_jax.reports import evaluation_report
 
     alpha = 0.125
     assert min(abs(a - alpha) for a in DEFAULT_ALPHAS) > 1e-3
@@ -241,7 +240,7 @@ def test_an_operating_alpha_outside_the_grid_is_calibrated_and_reported(batch):
     i = cp.index(alpha)
     assert cp.alphas[i] == pytest.approx(alpha, abs=1e-6)
     assert knn.summary.alpha == alpha and knn.summary.cp_unseen.bal_acc.mean == cp.bal_acc[i]
-    table = report.markdown_table(rows, alpha=alpha, data_note="")
+    table = evaluation_report.markdown_table(rows, alpha=alpha, data_note="")
     assert "| Max prob. | – | – |" in table and "CP columns at α = 0.125:" in table
     s = knn.summary
     assert (f"| Cosine dist. k-NN | {100 * s.auc_seen.mean:.2f} ± 0.00 | {100 * s.auc_unseen.mean:.2f} ± 0.00 "

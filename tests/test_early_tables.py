@@ -16,15 +16,15 @@ import numpy as np
 import pytest
 
 from safe_jax.baselines import harness, registry
-from safe_jax.baselines.table import format_table
-from safe_jax.evaluation import early, evaluate, report
-from safe_jax.evaluation.early_report import fmt
+from safe_jax.evaluation import early, evaluate
 from safe_jax.evaluation.measure_options import MeasureOptions
 from safe_jax.evaluation.protocol_config import ProtocolConfig, SafeGrid
 from safe_jax.evaluation.results import MethodResult
 from safe_jax.evaluation.seed_results import EarlyMetrics
-from safe_jax.evaluation.summaries import EarlySummary
+from safe_jax.evaluation.summaries import EarlySummary, fmt
 from safe_jax.method import training
+from safe_jax.reports import evaluation_report
+from safe_jax.reports.baselines_report import format_table
 from safe_jax.rollouts.store import RolloutBatch, StoreError
 from tests import planted
 
@@ -132,7 +132,7 @@ def test_safe_rows_carry_early_metrics_consistent_with_the_headline_and_cp_colum
 
 
 def test_report_tables_plots_and_json_round_trip(protocol, moded, tmp_path):
-    payload = report.write_report(tmp_path, protocol, moded, alpha=PCFG.alpha, store="test")
+    payload = evaluation_report.write_report(tmp_path, protocol, moded, store="test")
     table = (tmp_path / "table.md").read_text()
     assert "| AUC unseen @25% T_task | AUC unseen @50% T_task | AUC unseen @75% T_task | AUC unseen @100% T_task |" \
         in table
@@ -157,7 +157,7 @@ def test_report_tables_plots_and_json_round_trip(protocol, moded, tmp_path):
 def test_pick_mode_episodes_is_the_first_by_key():
     meta = [{"failure_mode": m} for m in ("success", "drop", "drop", "timeout", "success")]
     keys = ("e4", "e3", "e1", "e0", "e2")
-    assert report.pick_mode_episodes(meta, keys, ("success", "drop", "timeout")) == {"drop": 2, "timeout": 3,
+    assert evaluation_report.pick_mode_episodes(meta, keys, ("success", "drop", "timeout")) == {"drop": 2, "timeout": 3,
                                                                                       "success": 4}
 
 
@@ -167,7 +167,7 @@ def test_a_store_without_modes_gets_the_aucs_and_no_per_mode_table(moded, tmp_pa
     s = res.methods["SAFE-MLP"].per_seed[0]
     assert s.early_unseen.modes == () and not s.early_unseen.has_modes
     assert s.early_unseen.auc_fraction[-1] == s.auc_unseen
-    payload = report.write_report(tmp_path, res, bare, alpha=PCFG.alpha, store="v1")
+    payload = evaluation_report.write_report(tmp_path, res, bare, store="v1")
     table = (tmp_path / "table.md").read_text()
     assert "AUC unseen @25% T_task" in table and "per failure mode" not in table
     assert "failure_modes.png" not in payload["plots"] and not (tmp_path / "failure_modes.png").exists()

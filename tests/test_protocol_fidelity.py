@@ -7,9 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from safe_jax.evaluation import evaluate, metrics, presets, report, splits
+from safe_jax.evaluation import evaluate, metrics, presets, splits
 from safe_jax.evaluation.protocol_config import ProtocolConfig
 from safe_jax.method import conformal, training
+from safe_jax.reports import evaluation_report
 from safe_jax.rollouts import store, synthetic
 
 
@@ -146,7 +147,7 @@ def test_a_preset_search_selects_the_informative_feature_and_reports_it(tmp_path
     cov = row.summary.coverage
     assert set(cov) == {"authors", "conservative"} and 0 <= cov["conservative"]["seen"].mean <= 1
     assert cov["conservative"]["seen"].mean >= cov["authors"]["seen"].mean  # a wider band covers at least as much
-    report.write_report(tmp_path / "out", res, b, alpha=pcfg.alpha, store="test")
+    evaluation_report.write_report(tmp_path / "out", res, b, store="test")
     table = (tmp_path / "out" / "table.md").read_text()
     assert "CP coverage at α = 0.15" in table and f"feature={good}" in table and "not in this store" in table
 

@@ -4,8 +4,8 @@ Each method on each seed's split is :func:`safe_jax.baselines.selection.evaluate
 search on eval-seen, eval-unseen and CP curves at the selected config); :func:`run_baselines`
 runs every selected method over every seed and returns a :class:`BaselineRun` of
 :class:`safe_jax.evaluation.results.MethodResult` rows (the type SAFE's rows have too; ``to_json()``
-for files). :mod:`safe_jax.baselines.table` renders it in the layout of Table 1,
-:mod:`safe_jax.baselines.plot` draws its CP curves and :mod:`safe_jax.baselines.report` saves both.
+for files). :mod:`safe_jax.reports.baselines_report` renders it in the layout of Table 1, draws its
+CP curves and saves both.
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ from safe_jax.baselines import registry
 from safe_jax.baselines.common import BaselineInputError
 from safe_jax.baselines.selection import SelectedScores, as_feature_dict, evaluate_selected
 from safe_jax.evaluation import metrics, splits
-from safe_jax.evaluation.early_report import fmt
 from safe_jax.evaluation.measure_options import MeasureOptions
 from safe_jax.evaluation.protocol_config import DEFAULT_ALPHAS, ProtocolConfig
 from safe_jax.evaluation.results import MethodResult
+from safe_jax.evaluation.summaries import fmt
 from safe_jax.method import conformal
 from safe_jax.rollouts.store import RolloutBatch
 from safe_jax.shared.formatting import NOT_APPLICABLE
@@ -133,9 +133,10 @@ def run_baselines(
                        extra_missing=extra_missing)
 
 
-def report_rows(results: BaselineRun, alpha: float = ProtocolConfig.alpha) -> dict[str, MethodResult]:
-    """The baselines as extra rows for :func:`safe_jax.evaluation.report.write_report`, by method name,
-    summarised at ``alpha`` (KeyError if ``alpha`` was not calibrated: pass it to
-    :func:`run_baselines`)."""
+def report_rows(results: BaselineRun, alpha: float | None = None) -> dict[str, MethodResult]:
+    """The baselines as extra rows for :func:`safe_jax.reports.evaluation_report.write_report`, by method name,
+    summarised at ``alpha`` (default: the run's operating ``results.alpha``; KeyError if ``alpha`` was not
+    calibrated: pass it to :func:`run_baselines`)."""
+    alpha = results.alpha if alpha is None else alpha
     conformal.alpha_index(results.alphas, alpha)
     return {r.name: r.at_alpha(alpha) for r in results.methods.values()}

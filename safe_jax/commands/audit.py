@@ -144,7 +144,7 @@ def run(a: Audit) -> dict:
 
 
 def _plot(path: Path, log_m, log_sr, failed, deltas, *, title: str) -> None:
-    from safe_jax.evaluation.plots import plt, save_png
+    from safe_jax.reports.plots import plt, save_png
 
     fig, ax = plt.subplots(figsize=(7, 3.8))
     n = np.arange(1, len(log_m) + 1)

@@ -19,12 +19,11 @@ import tyro
 from safe_jax.baselines import harness, registry
 from safe_jax.baselines.learned_ood import OODConfig
 from safe_jax.baselines.loading import extras_in_every_episode, load_for_baselines
-from safe_jax.baselines.report import save_report
-from safe_jax.baselines.table import format_table
 from safe_jax.commands.output_targets import check_report_dir
 from safe_jax.evaluation.measure_options import MeasureOptions
 from safe_jax.evaluation.protocol_config import DEFAULT_ALPHAS
 from safe_jax.method import conformal
+from safe_jax.reports.baselines_report import format_table, save_report
 from safe_jax.shared import checks
 from safe_jax.shared.errors import ConfigError
 

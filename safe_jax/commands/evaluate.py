@@ -15,15 +15,14 @@ import numpy as np
 import tyro
 
 from safe_jax.baselines import harness, registry
-from safe_jax.baselines import report as baseline_report
-from safe_jax.baselines import table as baseline_table
 from safe_jax.baselines.loading import extras_in_every_episode
 from safe_jax.commands.output_targets import check_report_dir
-from safe_jax.evaluation import axes, axes_report, evaluate, metrics, plots, presets, report, search_backend, splits
+from safe_jax.evaluation import axes, evaluate, metrics, presets, search_backend, splits
 from safe_jax.evaluation.axes_input import AxesError, shifted_rollouts
 from safe_jax.evaluation.measure_options import MeasureOptions
 from safe_jax.evaluation.protocol_config import ProtocolConfig
 from safe_jax.method import checkpoint
+from safe_jax.reports import axes_report, baselines_report, evaluation_report, plots
 from safe_jax.rollouts.store import available_features, load_rollouts
 from safe_jax.shared import atomic
 from safe_jax.shared.errors import ConfigError
@@ -86,11 +85,10 @@ def run_evaluation(batch, out: Path, protocol_config: ProtocolConfig, *, baselin
         extra_evals = None if shifted is None else [{f: rollouts.batch for f, rollouts in shifted.items()
                                                      if f == batch.feature_name}]
         baseline_run = _baseline_run(batch, out, protocol_config, baselines_as, extra_evals)
-        extra = harness.report_rows(baseline_run, protocol_config.alpha)
-        extra_tables = baseline_table.newer_metrics_table([r for r in extra.values() if r.applies],
-                                                          alpha=protocol_config.alpha)
-    payload = report.write_report(out, results, batch, alpha=protocol_config.alpha, store=store_name,
-                                  extra_rows=extra, extra_tables=extra_tables)
+        extra = harness.report_rows(baseline_run)
+        extra_tables = baselines_report.newer_metrics_table(baseline_run)
+    payload = evaluation_report.write_report(out, results, batch, store=store_name, extra_rows=extra,
+                                             extra_tables=extra_tables)
     print((out / "table.md").read_text())
     print(f"wrote {out}/metrics.json, table.md and {len(payload['plots'])} plots")
     if shifted is not None:
@@ -120,7 +118,7 @@ def _baseline_run(batch, out: Path, protocol_config: ProtocolConfig, baselines_a
                                     split_rule=protocol_config.split_rule,
                                     options=registry.BaselineOptions(baselines_as=baselines_as),
                                     extra_evals=extra_evals)
-    baseline_report.save_report(results, out / "baselines")
+    baselines_report.save_report(results, out / "baselines")
     return results
 
 
@@ -180,8 +178,7 @@ def load_shifted(base_store: Path, stores: Sequence[Path], base: dict, extras: S
 
 
 def _evaluate_checkpoint(a: Evaluate) -> dict:
-    det = checkpoint.load_detector(a.detector)
-    batch = checkpoint.rollouts_for(det, a.store)
+    det, batch = checkpoint.load_with_rollouts(a.detector, a.store)
     parts = {"all": np.arange(batch.num)}
     sp = splits.recorded_split(batch.task_ids, det.meta.get("split")) if str(a.store) == det.meta.get("store") else None
     if sp is not None:

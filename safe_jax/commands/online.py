@@ -17,6 +17,7 @@ import tyro
 from safe_jax.commands.output_targets import check_output_file, check_report_dir
 from safe_jax.evaluation import evaluate, online_replay, splits
 from safe_jax.method import checkpoint, conformal
+from safe_jax.reports import online_report
 from safe_jax.rollouts.store import StoreError, load_rollouts
 from safe_jax.shared import atomic, checks
 from safe_jax.shared.errors import ConfigError
@@ -81,10 +82,8 @@ def run(a: Online) -> dict:
     batches = {p: load_rollouts(p, feature) for p in dict.fromkeys(stores)}
     per_split, rows_csv, splits_json = [], [], []
     for path, det, store_path in zip(a.detector, dets, stores, strict=True):
-        batch = batches[store_path]
+        batch = det.fitting(batches[store_path], store_path)
         T = batch.features.shape[1]
-        if batch.dim != det.feature_dim:
-            raise checkpoint.CheckpointError(f"{path}: store feature dim {batch.dim} != detector's {det.feature_dim}")
         split = splits.recorded_split(batch.task_ids, det.meta.get("split"))
         if split is None or det.bands is None:
             raise checkpoint.CheckpointError(f"{path}: no task split or CP band recorded (use safe-jax train)")
@@ -128,11 +127,11 @@ def run(a: Online) -> dict:
     summary = {**online_replay.to_json(combined, a.alphas), "splits": splits_json, "note": note,
                "default_method": DEFAULT_METHOD}
     atomic.write_text(a.out / "summary.json", json.dumps(summary, indent=2, allow_nan=True))
-    atomic.write_text(a.out / "table.md", online_replay.table(combined, a.alphas, note=note))
+    atomic.write_text(a.out / "table.md", online_report.table(combined, a.alphas, note=note))
     plot = a.plot or a.out / "running_fpr.png"
-    online_replay.plot_running_fpr(plot, per_split, a.alphas, list(combined),
+    online_report.plot_running_fpr(plot, per_split, a.alphas, list(combined),
                                    title=f"online calibration, streams of {store_names}", note=note)
-    print(online_replay.table(combined, a.alphas, note=note))
+    print(online_report.table(combined, a.alphas, note=note))
     print(f"wrote {a.out}/{{episodes.csv,summary.json,table.md}} and {plot}")
     return summary
 

@@ -1,2 +1,2 @@
-"""The paper's protocol: splits, presets, metrics, early detection, typed results, tables, plots, the
-three axes, replays."""
+"""The paper's protocol: splits, presets, metrics, early detection, typed results, the three axes,
+replays."""

@@ -7,8 +7,7 @@
 
 The shifted rollouts and their base tasks: :mod:`safe_jax.evaluation.axes_input`; one split's figures:
 :mod:`safe_jax.evaluation.axes_measure`; this module: every method over the seeds, as one JSON-able
-dict (axes.json); :mod:`safe_jax.evaluation.axes_markdown` writes axes.md, :mod:`safe_jax.evaluation.axes_plot`
-axes.png and :mod:`safe_jax.evaluation.axes_report` saves the three.
+dict (axes.json); :mod:`safe_jax.reports.axes_report` writes it as axes.json, axes.md and axes.png.
 
 T_task is taken per (suite, task_id) among the evaluated rows: a perturbed suite changes how long a
 task takes, so the base suite's horizon would not fit it. An axis (or a variant within one) never

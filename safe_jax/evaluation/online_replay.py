@@ -1,5 +1,6 @@
 """Offline replay of a rollout store as a deployment stream: static and online calibration side by
-side (what ``safe-jax online`` runs), with the stream metrics, the table and the running-FPR plot.
+side (what ``safe-jax online`` runs), with the stream metrics (their table and running-FPR plot:
+:mod:`safe_jax.reports.online_report`).
 
 A stream is a detector's eval-unseen episodes (by default) in collection order (``finished_at``)
 or in seeded shuffles. Every method starts from the band calibrated on the checkpoint's eval-seen
@@ -19,7 +20,6 @@ import numpy as np
 
 from safe_jax.method import online
 from safe_jax.shared.array_types import Orders
-from safe_jax.shared.formatting import NOT_APPLICABLE, mean_std
 
 PerStream = Float[np.ndarray, "a o"]
 Running = Float[np.ndarray, "a o n"]
@@ -124,23 +124,6 @@ def combine(per_split: Sequence[Mapping[str, StreamResult]]) -> dict[str, dict[s
             for m in names}
 
 
-def table(combined: Mapping[str, Mapping[str, np.ndarray]], alphas: Sequence[float], *, note: str = "") -> str:
-    """Markdown: one row per (α, method), FPR / TPR (×100) / T-det, mean ± std over streams."""
-    lines = ["| α | method | FPR on successes | abs(FPR − α) | TPR | T-det |", "|---|---|---|---|---|---|"]
-    for i, a in enumerate(alphas):
-        for m, d in combined.items():
-            f, t, td = (np.asarray(d[k][i], np.float64) for k in ("fpr", "tpr", "t_det"))
-            lines.append(f"| {a:g} | {m} | {_pm(100 * f)} | {100 * np.nanmean(np.abs(f - a)):.1f} | {_pm(100 * t)} "
-                         f"| {_pm(td, 2)} |")
-    return "\n".join(lines) + (f"\n\n{note}\n" if note else "\n")
-
-
-def _pm(x: np.ndarray, digits: int = 1) -> str:
-    """Mean ± std over the streams of the finite values of ``x`` (already in the table's unit)."""
-    x = x[np.isfinite(x)]
-    return NOT_APPLICABLE if x.size == 0 else mean_std(x.mean(), x.std(), scale=1.0, digits=digits)
-
-
 def coverage_gap(combined: Mapping[str, Mapping[str, np.ndarray]], alphas: Sequence[float]) -> dict[str, float]:
     """Per method: mean over α and streams of |FPR − α| (how far the false-alarm promise is missed)."""
     a = np.asarray(alphas)[:, None]
@@ -151,33 +134,3 @@ def to_json(combined: Mapping[str, Mapping[str, np.ndarray]], alphas: Sequence[f
     return {"alphas": [float(a) for a in alphas],
             "methods": {m: {k: np.asarray(v).tolist() for k, v in d.items()} for m, d in combined.items()},
             "coverage_gap": coverage_gap(combined, alphas)}
-
-
-def plot_running_fpr(path, per_split: Sequence[Mapping[str, StreamResult]], alphas: Sequence[float],
-                     methods: Sequence[str], *, title: str = "", note: str = ""):
-    """Running FPR on successes vs the number of successes seen, mean over streams, one panel per α,
-    with the target α dashed."""
-    from safe_jax.evaluation.plots import plt, save_png  # matplotlib (Agg): only when a plot is asked for
-
-    fig, axes = plt.subplots(1, len(alphas), figsize=(3.2 * len(alphas), 3.2), sharey=True, squeeze=False)
-    for i, (a, ax) in enumerate(zip(alphas, axes[0], strict=True)):
-        for m in methods:
-            curves = []
-            for r in per_split:
-                for o in range(r[m].running_fpr.shape[1]):
-                    # one point per success: the running FPR right after it
-                    curves.append(r[m].running_fpr[i, o][r[m].success[o] == 1])
-            k = min(len(c) for c in curves)
-            mean = np.mean([c[:k] for c in curves], axis=0)
-            ax.plot(np.arange(1, k + 1), mean, label=m, lw=1.6 if m == STATIC else 1.2)
-        ax.axhline(a, color="k", ls="--", lw=1, label="target α")
-        ax.set_title(f"α = {a:g}")
-        ax.set_xlabel("successful episodes seen")
-    axes[0][0].set_ylabel("running FPR on successes")
-    axes[0][-1].legend(fontsize=7, loc="upper right")
-    if title:
-        fig.suptitle(title, fontsize=9)
-    if note:
-        fig.text(0.995, 0.005, note, ha="right", va="bottom", fontsize=7, color="0.4")
-    fig.tight_layout()
-    return save_png(fig, path)

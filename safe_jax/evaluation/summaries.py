@@ -4,6 +4,8 @@
     CPAtAlpha      the CP rates at one α, mean ± std over seeds
     EarlySummary   :class:`safe_jax.evaluation.seed_results.EarlyMetrics` mean ± std over seeds
     MethodSummary  mean ± std of the headline numbers, and CP at the operating α
+
+and :func:`fmt`, a :class:`MeanStd` as a table cell.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from safe_jax.evaluation.seed_results import (
     floats_from_json,
 )
 from safe_jax.method import conformal
+from safe_jax.shared.formatting import NOT_APPLICABLE, mean_std
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +62,14 @@ class MeanStd:
 
 
 EMPTY = MeanStd(mean=float("nan"), std=float("nan"), n=0)
+
+
+def fmt(stats: MeanStd | None, scale: float = 100.0, digits: int = 2, *, sign: bool = False) -> str:
+    """A :class:`MeanStd` cell: :func:`safe_jax.shared.formatting.mean_std` of ``stats``, or
+    :data:`~safe_jax.shared.formatting.NOT_APPLICABLE` without a value."""
+    if stats is None or stats.empty:
+        return NOT_APPLICABLE
+    return mean_std(stats.mean, stats.std, scale=scale, digits=digits, sign=sign)
 
 
 @dataclasses.dataclass(frozen=True)

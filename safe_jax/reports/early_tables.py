@@ -1,6 +1,6 @@
 """Markdown for the early-detection metrics (:mod:`safe_jax.evaluation.early`), shared by the evaluation's
-table.md (:mod:`safe_jax.evaluation.report`) and the baselines' table (:mod:`safe_jax.baselines.harness`), so
-SAFE's rows and the baselines' read alike.
+table.md (:mod:`safe_jax.reports.evaluation_report`) and the baselines' (:mod:`safe_jax.reports.baselines_report`),
+so SAFE's rows and the baselines' read alike.
 
 Everything here reads :class:`safe_jax.evaluation.summaries.EarlySummary` fields of already summarised rows;
 a row without them (not measured, or not applicable) shows
@@ -14,16 +14,8 @@ from collections.abc import Mapping, Sequence
 import math
 
 from safe_jax.evaluation.results import MethodResult
-from safe_jax.evaluation.summaries import EarlySummary, MeanStd
-from safe_jax.shared.formatting import NOT_APPLICABLE, mean_std
-
-
-def fmt(stats: MeanStd | None, scale: float = 100.0, digits: int = 2, *, sign: bool = False) -> str:
-    """A :class:`MeanStd` cell: :func:`safe_jax.shared.formatting.mean_std` of ``stats``, or
-    :data:`~safe_jax.shared.formatting.NOT_APPLICABLE` without a value."""
-    if stats is None or stats.empty:
-        return NOT_APPLICABLE
-    return mean_std(stats.mean, stats.std, scale=scale, digits=digits, sign=sign)
+from safe_jax.evaluation.summaries import EarlySummary, fmt
+from safe_jax.shared.formatting import NOT_APPLICABLE
 
 
 def _pct(f: float) -> str:

@@ -1,24 +1,28 @@
-"""The baselines' table.md: a :class:`safe_jax.baselines.harness.BaselineRun` in the layout of the
-paper's Table 1 (group | method | seen | unseen, ROC-AUC × 100, mean ± std over seeds), then the
-early-detection tables SAFE's table.md has (:mod:`safe_jax.evaluation.early_report`), then the newer
-detectors' calibration and alarm metrics (:func:`newer_metrics_table`)."""
+"""The baselines' report, from a :class:`safe_jax.baselines.harness.BaselineRun`: table.md in the layout
+of the paper's Table 1 (group | method | seen | unseen, ROC-AUC × 100, mean ± std over seeds), then the
+early-detection tables SAFE's table.md has (:mod:`safe_jax.reports.early_tables`) and the newer detectors'
+calibration and alarm metrics (:func:`newer_metrics_table`); cp_curves.png (bal-acc vs T-det over α for
+every method); results.json (NaN as null)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import json
+from pathlib import Path
 
 from safe_jax.baselines.harness import BaselineRun
-from safe_jax.evaluation import early_report
-from safe_jax.evaluation.early_report import fmt
 from safe_jax.evaluation.results import MethodResult
-from safe_jax.evaluation.summaries import MeanStd
+from safe_jax.evaluation.summaries import MeanStd, fmt
+from safe_jax.reports import early_tables
+from safe_jax.reports.plots import plt, save_png
+from safe_jax.shared import atomic
 from safe_jax.shared.formatting import NOT_APPLICABLE
+from safe_jax.shared.json_types import to_json_types
 
 
 def format_table(results: BaselineRun) -> str:
     """Markdown in the layout of Table 1: ROC-AUC × 100, mean ± std over seeds; the best mean of each
     column in bold; an inapplicable method's cells not applicable, with the reason below the table.
-    Then the early-detection tables (:mod:`safe_jax.evaluation.early_report`) of the applicable methods."""
+    Then the early-detection tables (:mod:`safe_jax.reports.early_tables`) of the applicable methods."""
     rows = list(results.methods.values())
 
     def cell(row: MethodResult, col: str) -> MeanStd:
@@ -56,14 +60,15 @@ def format_table(results: BaselineRun) -> str:
         lines += ["", "Not applicable to this data:", *notes]
     # early detection after Table 1 (its layout unchanged): the same tables as SAFE's table.md
     applicable = {r.name: r for r in rows if r.applies}
-    early_md = early_report.auc_table(applicable) + early_report.mode_tables(applicable, alpha=results.alpha)
-    return "\n".join(lines) + "\n" + early_md + newer_metrics_table(applicable.values(), alpha=results.alpha)
+    early_md = early_tables.auc_table(applicable) + early_tables.mode_tables(applicable, alpha=results.alpha)
+    return "\n".join(lines) + "\n" + early_md + newer_metrics_table(results)
 
 
-def newer_metrics_table(rows: Iterable[MethodResult], *, alpha: float) -> str:
-    """The newer detectors' metrics of every applicable row on eval-unseen at the operating α: Brier
+def newer_metrics_table(results: BaselineRun) -> str:
+    """The newer detectors' metrics of every applicable row on eval-unseen at the run's operating α: Brier
     score and ECE where the score is a per-call failure probability, bal-acc (the CP columns' rate,
     read from the row's summary) and the time-weighted accuracy of the same flags."""
+    alpha = results.alpha
     lines = [
         "",
         f"Calibration and alarm metrics on eval-unseen at α = {alpha:g}, mean ± std over splits "
@@ -75,7 +80,7 @@ def newer_metrics_table(rows: Iterable[MethodResult], *, alpha: float) -> str:
         "| Method | bal-acc @α | TWA @α | Brier / ECE |",
         "|---|---|---|---|",
     ]
-    for r in rows:
+    for r in (r for r in results.methods.values() if r.applies):
         s = r.summary
         bal_acc = s.cp_unseen.bal_acc if s.cp_unseen is not None else None
         calibration = NOT_APPLICABLE  # one cell, so a row without a probability shows one marker, not two
@@ -83,3 +88,37 @@ def newer_metrics_table(rows: Iterable[MethodResult], *, alpha: float) -> str:
             calibration = f"{fmt(s.brier_unseen, scale=1.0, digits=3)} / {fmt(s.ece_unseen, scale=1.0, digits=3)}"
         lines.append(f"| {r.name} | {fmt(bal_acc)} | {fmt(s.twa_unseen)} | {calibration} |")
     return "\n".join(lines) + "\n"
+
+
+def plot_cp_curves(results: BaselineRun, path: str | Path, title: str = "eval-unseen, functional CP over α") -> Path:
+    """bal-acc vs T-det (mean over seeds, one point per α) for every method on one PNG;
+    methods that need sampled chunks in gray, as in the paper."""
+    fig, ax = plt.subplots(figsize=(7, 5))
+    curves = {r.name: (r, c[0]) for r in results.methods.values() if (c := r.cp_unseen_curve()) is not None}
+    cmap = plt.get_cmap("tab20", max(sum(not r.needs_samples for r, _ in curves.values()), 1))
+    colour = 0
+    for name, (row, cp) in curves.items():
+        if row.needs_samples:
+            style = {"color": "0.6", "linestyle": "--"}
+        else:
+            style = {"color": cmap(colour)}
+            colour += 1
+        ax.plot(cp.t_det, cp.bal_acc, marker="o", markersize=3, label=name, **style)
+    ax.set_xlabel("T-det (relative detection time, lower is earlier)")
+    ax.set_ylabel("balanced accuracy")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2, loc="lower right")
+    fig.tight_layout()
+    return save_png(fig, path, dpi=130)
+
+
+def save_report(results: BaselineRun, out_dir: str | Path) -> dict[str, Path]:
+    """``results.json`` (NaN as null), ``table.md`` and ``cp_curves.png`` under ``out_dir``."""
+    out = Path(out_dir)
+    paths = {"json": out / "results.json", "table": out / "table.md", "plot": out / "cp_curves.png"}
+    payload = to_json_types(results.to_json(), nan_as_null=True)
+    atomic.write_text(paths["json"], json.dumps(payload, indent=1, allow_nan=False))
+    atomic.write_text(paths["table"], format_table(results))
+    plot_cp_curves(results, paths["plot"])
+    return paths

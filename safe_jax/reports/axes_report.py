@@ -1,15 +1,24 @@
-"""axes.md: the three evaluation axes' result (:func:`safe_jax.evaluation.axes.evaluate_axes`'s dict) as
-markdown: methods × axes, per shifted variant, per failure mode."""
+"""The three evaluation axes' report: :func:`safe_jax.evaluation.axes.evaluate_axes`' dict as axes.md
+(methods × axes, per shifted variant, per failure mode), axes.png (ROC-AUC vs fraction of T_task, one
+panel per axis, a line per method, mean ± std over splits; SAFE and the best baseline in colour, the other
+baselines in gray) and axes.json (NaN as null)."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+import json
 import math
+from pathlib import Path
+
+import numpy as np
 
 from safe_jax.evaluation.axes_input import AXES, SHIFTED_AXES
 from safe_jax.evaluation.axes_measure import RATES
 from safe_jax.evaluation.summaries import MeanStd
+from safe_jax.reports.plots import plt, save_png
+from safe_jax.shared import atomic
 from safe_jax.shared.formatting import NOT_APPLICABLE, mean_std
+from safe_jax.shared.json_types import to_json_types
 
 # how the CP rates' flag rule (ProtocolConfig.flag_rule) reads in the table's caption
 FLAG_TEXT = {"above": "strict s_t > δ_t", "at_or_above": "s_t ≥ δ_t"}
@@ -115,3 +124,36 @@ def to_markdown(res: Mapping) -> str:
     if notes:
         lines += ["", "Undefined cells:", *notes]
     return "\n".join(lines) + "\n"
+
+
+def plot_axes(res: Mapping, path: Path) -> Path:
+    """:func:`safe_jax.evaluation.axes.evaluate_axes`' result as a PNG at ``path``."""
+    x = np.asarray(res["fractions"]) * 100
+    fig, panels = plt.subplots(1, len(AXES), figsize=(5 * len(AXES), 4), sharey=True)
+    for ax, (axis, title) in zip(np.atleast_1d(panels), AXES.items(), strict=True):
+        for name, method in res["methods"].items():
+            cells = auc_fraction_cells(method["summary"][axis], len(x))
+            mean = np.asarray([c["mean"] if c["n"] else np.nan for c in cells], float)
+            std = np.asarray([c["std"] if c["n"] else np.nan for c in cells], float)
+            highlight = method["key"].startswith("safe_") or name == res.get("best_baseline")
+            label = name + (" (best baseline)" if name == res.get("best_baseline") else "")
+            style = {"marker": "o", "label": label} if highlight else {"color": "0.75", "linewidth": 0.8}
+            ax.errorbar(x, mean, yerr=std if highlight else None, capsize=3, **style)
+        ax.axhline(0.5, color="0.5", linestyle=":", linewidth=0.8)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("% of T_task")
+        ax.grid(alpha=0.3)
+    np.atleast_1d(panels)[0].set_ylabel("ROC-AUC (mean ± std over splits; gray: other baselines)")
+    np.atleast_1d(panels)[0].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return save_png(fig, path)
+
+
+def save_axes(res: Mapping, out_dir: Path) -> dict[str, Path]:
+    """:func:`safe_jax.evaluation.axes.evaluate_axes`' result as the three files under ``out_dir``."""
+    out = Path(out_dir)
+    paths = {"json": out / "axes.json", "table": out / "axes.md", "plot": out / "axes.png"}
+    atomic.write_text(paths["json"], json.dumps(to_json_types(res, nan_as_null=True), indent=1, allow_nan=False))
+    atomic.write_text(paths["table"], to_markdown(res))
+    plot_axes(res, paths["plot"])
+    return paths

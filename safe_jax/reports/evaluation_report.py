@@ -11,11 +11,12 @@ import platform
 import jax
 import numpy as np
 
-from safe_jax.evaluation import early, early_report, metrics, plots
-from safe_jax.evaluation.early_report import fmt
+from safe_jax.evaluation import early, metrics
 from safe_jax.evaluation.evaluate import ProtocolResult
 from safe_jax.evaluation.results import MethodResult
+from safe_jax.evaluation.summaries import fmt
 from safe_jax.method import conformal
+from safe_jax.reports import early_tables, plots
 from safe_jax.rollouts.store import RolloutBatch
 from safe_jax.rollouts.synthetic import is_synthetic
 from safe_jax.shared import atomic
@@ -34,7 +35,7 @@ def markdown_table(rows: Mapping[str, MethodResult], *, alpha: float, data_note:
     fractions = early.FRACTIONS  # the early-detection AUCs, appended after the paper's columns
     lines += [
         "| Method | ROC-AUC seen | ROC-AUC unseen | bal-acc unseen @α | T-det unseen @α "
-        "| TPR unseen @α | TNR unseen @α | " + " | ".join(early_report.fraction_header(fractions)) + " |",
+        "| TPR unseen @α | TNR unseen @α | " + " | ".join(early_tables.fraction_header(fractions)) + " |",
         "|---|---|---|---|---|---|---|" + "---|" * len(fractions),
     ]
     for name, row in rows.items():
@@ -43,7 +44,7 @@ def markdown_table(rows: Mapping[str, MethodResult], *, alpha: float, data_note:
         lines.append(
             f"| {name} | {fmt(s.auc_seen)} | {fmt(s.auc_unseen)} | {fmt(cp and cp.bal_acc)} "
             f"| {fmt(cp and cp.t_det, 1.0)} | {fmt(cp and cp.tpr)} | {fmt(cp and cp.tnr)} | "
-            + " | ".join(early_report.fraction_cells(s.early_unseen, fractions)) + " |"
+            + " | ".join(early_tables.fraction_cells(s.early_unseen, fractions)) + " |"
         )
     n_seeds = max((len(r.per_seed) for r in rows.values()), default=0)
     lines += [
@@ -125,21 +126,21 @@ def write_report(
     results: ProtocolResult,
     batch: RolloutBatch,
     *,
-    alpha: float,
     store: str = "",
     extra_rows: Mapping[str, MethodResult] | None = None,
     extra_tables: str = "",
 ) -> dict:
-    """``results`` from :func:`safe_jax.evaluation.evaluate.run_protocol`; ``extra_rows`` (baselines, from
-    :func:`safe_jax.baselines.harness.report_rows`) join the same table; ``extra_tables`` (markdown) end
-    table.md. Returns what metrics.json holds."""
+    """``results`` from :func:`safe_jax.evaluation.evaluate.run_protocol`, reported at their operating α;
+    ``extra_rows`` (baselines, from :func:`safe_jax.baselines.harness.report_rows`) join the same table;
+    ``extra_tables`` (markdown) end table.md. Returns what metrics.json holds."""
     out = Path(out_dir)
+    alpha = results.alpha
     synthetic = is_synthetic(batch)
     banner = SYNTHETIC_BANNER if synthetic else ""
     note = SYNTHETIC_BANNER if synthetic else f"rollouts: {store} ({batch.num} episodes)"
     rows = {name: _at(row, alpha) for name, row in {**results.methods, **(extra_rows or {})}.items()}
     table = markdown_table(rows, alpha=alpha, data_note=note)
-    table += early_report.auc_table(rows) + early_report.mode_tables(rows, alpha=alpha)
+    table += early_tables.auc_table(rows) + early_tables.mode_tables(rows, alpha=alpha)
     proto = results.protocol
     if proto:
         ep = proto["train"]["epochs"]
