@@ -126,10 +126,8 @@ def _compile(fn, *args):
 
 def bench_model(kind: Kind, args: Args, progress=None) -> dict:
     """One model's figures. ``progress(partial)`` is called after each first call with what is known so far."""
-    from openpi.policies import policy as _policy
-
     from openpi_hooks.models import features as hook_features
-    from openpi_hooks.models import jax_cache, pi0_fast_features, pi0_features
+    from openpi_hooks.models import jax_cache, openpi_policy, pi0_fast_features, pi0_features
     from openpi_hooks.serving.policy import MonitoredPolicy
     from openpi_hooks.small_models import tiny
     from safe_jax.method.monitor import Monitor
@@ -164,8 +162,7 @@ def bench_model(kind: Kind, args: Args, progress=None) -> dict:
     graphdef, state = nnx.split(model)
 
     def policy_for(monitor=None, num_samples=0):
-        base = _policy.Policy(model, sample_kwargs=dict(sample_kwargs))
-        base._rng = jax.random.key(args.seed)  # openpi evaluates `rng or key(0)`, which a key array cannot answer
+        base = openpi_policy.make(model, sample_kwargs=dict(sample_kwargs), seed=args.seed)
         return MonitoredPolicy(base, monitor=monitor, num_samples=num_samples)
 
     feat_policy = policy_for()

@@ -36,24 +36,18 @@ def test_the_kinds_module_is_light_and_spells_the_stock_kinds_once():
         kinds.unregister("pi0")
 
 
-# the modules whose job is one kind's recipe (the organism chain's per-organism tables, the benchmarks' data)
-RECIPES = {"libero_runner/organism/pipeline.py", "benchmarks/latency.py"}
-
-
 def _kind_literals(node) -> bool:
     values = node.elts if isinstance(node, ast.Tuple | ast.List | ast.Set) else [node]
     return any(isinstance(v, ast.Constant) and v.value in kinds.STOCK_NAMES for v in values)
 
 
-def test_no_module_branches_on_a_kind_name_but_the_adapters():
-    """A comparison with a kind's name (``kind == "pi0_fast"``, ``kind in ("pi0", "pi05")``) outside kinds.py
-    is a kind-specific choice the adapter should hold."""
+def test_no_module_branches_on_a_kind_name():
+    """A comparison with a kind's name (``kind == "pi0_fast"``, ``kind in ("pi0", "pi05")``) is a kind-specific
+    choice an adapter should hold (the adapters themselves compare none: each is its kind's)."""
     found = []
     files = [*ROOT.glob("openpi_hooks/**/*.py"), *ROOT.glob("libero_runner/**/*.py"), *ROOT.glob("benchmarks/*.py")]
     for path in files:
         rel = str(path.relative_to(ROOT))
-        if rel == "openpi_hooks/models/kinds.py" or rel in RECIPES:
-            continue
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Compare) and any(_kind_literals(c) for c in (node.left, *node.comparators)):
                 found.append(f"{rel}:{node.lineno}")
@@ -114,22 +108,20 @@ def _probe_policy(ProbePi0):
     import jax
     from openpi import transforms as _transforms
     from openpi.policies import libero_policy as _libero_policy
-    from openpi.policies import policy as _policy
 
+    from openpi_hooks.models import openpi_policy
     from openpi_hooks.small_models import tiny
     from openpi_hooks.small_models.local_tokenizer import LocalPaligemmaTokenizer
 
     cfg = tiny.tiny_pi0_config()
     model = ProbePi0(cfg, rngs=nnx.Rngs(jax.random.key(0)), variant=tiny.TINY_SIGLIP_VARIANT)
-    policy = _policy.Policy(
+    return openpi_policy.make(
         model,
         transforms=[_libero_policy.LiberoInputs(model_type=cfg.model_type), _transforms.ResizeImages(224, 224),
                     _transforms.TokenizePrompt(LocalPaligemmaTokenizer(cfg.max_token_len)),
                     _transforms.PadStatesAndActions(cfg.action_dim)],
         output_transforms=[_libero_policy.LiberoOutputs()],
     )
-    policy._rng = jax.random.key(0)  # as tiny's policies: openpi evaluates `rng or key(0)`
-    return policy
 
 
 @pytest.mark.openpi
@@ -162,4 +154,4 @@ def test_a_kind_registered_through_its_adapter_alone_is_served_to_the_stock_clie
     # LiberoOutputs keeps the first 7 of the model's 8 action dims; the feature is the chunk's mean over time
     np.testing.assert_allclose(feature[:7], reply["actions"].mean(axis=0), rtol=1e-5, atol=1e-6)
     assert "pi0_probe" not in kinds.names()
-    assert kinds.for_model(_probe_policy(ProbePi0)._model) is kinds.PI0  # unregistered: a plain π0 again
+    assert kinds.for_model(policy.model) is kinds.PI0  # unregistered: a plain π0 again

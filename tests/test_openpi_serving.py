@@ -11,6 +11,7 @@ pytest.importorskip("openpi_client")
 import jax  # noqa: E402
 from openpi_client import websocket_client_policy  # noqa: E402
 
+from openpi_hooks.serving import factory  # noqa: E402
 from openpi_hooks.serving import serve as serve_cli  # noqa: E402
 from openpi_hooks.serving.policy import MonitoredPolicy, ObservationError  # noqa: E402
 from openpi_hooks.serving.server import MonitoredPolicyServer, serve_in_thread  # noqa: E402
@@ -185,6 +186,6 @@ def test_serve_cli_parses_openpi_style_flags(tmp_path):
     assert pi05.policy.model == "pi05"
     ckpt = tyro.cli(serve_cli.Args, args=["policy:checkpoint", "--policy.config", "pi05_libero", "--policy.dir", "C"])
     # the self-check's example for a LIBERO config is openpi's LIBERO example observation
-    assert set(serve_cli.example_observation(ckpt)) >= {"observation/image", "observation/wrist_image",
+    assert set(factory.example_observation(ckpt)) >= {"observation/image", "observation/wrist_image",
                                                          "observation/state", "prompt"}
-    assert "cam_high" in serve_cli.example_observation(tyro.cli(serve_cli.Args, args=[]))["images"]  # ALOHA_SIM's
+    assert "cam_high" in factory.example_observation(tyro.cli(serve_cli.Args, args=[]))["images"]  # ALOHA_SIM's

@@ -18,7 +18,7 @@ from openpi_client import msgpack_numpy, websocket_client_policy  # noqa: E402
 import websockets.exceptions  # noqa: E402
 import websockets.sync.client  # noqa: E402
 
-from openpi_hooks.serving import recording, self_check  # noqa: E402
+from openpi_hooks.serving import factory, recording, self_check  # noqa: E402
 from openpi_hooks.serving import serve as serve_cli  # noqa: E402
 from openpi_hooks.serving.policy import MonitoredPolicy  # noqa: E402
 from openpi_hooks.serving.server import MonitoredPolicyServer, is_loopback, serve_in_thread  # noqa: E402
@@ -241,7 +241,7 @@ def test_serve_options_parity_and_refusals(tmp_path, monkeypatch):
     assert serve_cli.DEFAULT_CHECKPOINT[serve_cli.EnvMode.LIBERO][0] == "pi05_libero"
     assert serve_cli.DEFAULT_CHECKPOINT[serve_cli.EnvMode.DROID][0] == "pi05_droid"
     assert serve_cli.DEFAULT_CHECKPOINT[serve_cli.EnvMode.ALOHA][0] == "pi05_aloha"
-    assert serve_cli.config_and_checkpoint(args) == ("pi0_aloha_sim", "gs://openpi-assets/checkpoints/pi0_aloha_sim")
+    assert factory.config_and_checkpoint(args) == ("pi0_aloha_sim", "gs://openpi-assets/checkpoints/pi0_aloha_sim")
     monkeypatch.setenv(serve_cli.API_KEY_ENV, "from-env")
     assert tyro.cli(serve_cli.Args, args=[]).api_key == "from-env"
     assert tyro.cli(serve_cli.Args, args=["--api-key", "flag"]).api_key == "flag"
@@ -250,7 +250,7 @@ def test_serve_options_parity_and_refusals(tmp_path, monkeypatch):
     # a PyTorch openpi checkpoint: one clear line, before any model is built
     (tmp_path / "model.safetensors").write_bytes(b"")
     with pytest.raises(ConfigError, match="PyTorch openpi checkpoint"):
-        serve_cli.create_base_policy(serve_cli.Args(policy=serve_cli.Checkpoint("pi05_libero", str(tmp_path))))
+        factory.base_policy(factory.PolicyOptions(policy=factory.Checkpoint("pi05_libero", str(tmp_path))))
     # --record never overwrites earlier records
     monkeypatch.chdir(tmp_path)
     (tmp_path / "policy_records").mkdir()

@@ -56,7 +56,8 @@ class PolicySpec:
     """openpi training config name (e.g. pi0_libero), to load the policy in this process"""
     dir: str | None = None
     """its checkpoint directory"""
-    # In-process only (a server has its own): openpi_hooks' feature / detector options.
+    # In-process only (a server has its own): openpi_hooks' feature / detector options, the collector's names for
+    # fields of openpi_hooks.serving.factory.PolicyOptions (validated there, once).
     features: tuple[str, ...] | None = None
     """aggregated features to emit (unset: the model's, e.g. pi0/pre_velocity:hori=mean,diff=last)"""
     detector: str | None = None
@@ -131,23 +132,23 @@ def make_policy(spec: PolicySpec) -> Policy:
 
 def _in_process_policy(spec: PolicySpec, *, checkpoint: tuple[str, str] | None = None, tiny: str | None = None,
                        organism: str | None = None):
-    """The same feature-emitting (optionally monitored) policy the server wraps, in this process."""
-    from openpi_hooks.serving import serve
+    """The same feature-emitting (optionally monitored) policy the server wraps, built in this process by the
+    one composition root (:func:`openpi_hooks.serving.factory.build`)."""
+    from openpi_hooks.serving import factory
 
     if tiny is not None:
         if tiny not in kinds.STOCK_NAMES:
             raise ValueError(f"unknown tiny model {tiny!r}; expected " + " or ".join(
                 ", ".join(f"tiny:{name}" for name in kinds.STOCK_NAMES).rsplit(", ", 1)))
-        which = serve.Tiny(model=tiny)
+        which = factory.Tiny(model=tiny)
     elif organism is not None:
-        which = serve.Organism(dir=Path(organism))
+        which = factory.Organism(dir=Path(organism))
     else:
-        which = serve.Checkpoint(config=checkpoint[0], dir=checkpoint[1])
-    args = serve.Args(policy=which, features=spec.features, num_samples=spec.num_samples,
-                      sample_temperature=spec.sample_temperature,
-                      detector=None if spec.detector is None else Path(spec.detector),
-                      on_flag=spec.on_flag, candidates=spec.candidates, resample_rule=spec.resample_rule)
-    return serve.create_policy(args)
+        which = factory.Checkpoint(config=checkpoint[0], dir=checkpoint[1])
+    return factory.build(factory.PolicyOptions(
+        policy=which, features=spec.features, num_samples=spec.num_samples, sample_temperature=spec.sample_temperature,
+        detector=None if spec.detector is None else Path(spec.detector),
+        on_flag=spec.on_flag, candidates=spec.candidates, resample_rule=spec.resample_rule))
 
 
 # ----------------------------------------------------------------------------- websocket

@@ -1,13 +1,13 @@
 """A trained organism (compact or full checkpoint) behind openpi_hooks' feature-emitting
-:class:`~openpi_hooks.serving.policy.MonitoredPolicy`, as the organism's rollouts run it."""
+:class:`~openpi_hooks.serving.policy.MonitoredPolicy`, as the organism's rollouts run it (built by the one
+composition root, :func:`openpi_hooks.serving.factory.build`)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from openpi_hooks.serving.policy import MonitoredPolicy
+from openpi_hooks.serving import factory
 from openpi_hooks.small_models.organism_checkpoint import load_policy
-from safe_jax.method.monitor import load_monitor
 
 __all__ = ["load_feature_policy", "load_policy"]
 
@@ -17,8 +17,7 @@ def load_feature_policy(ckpt_dir: Path, *, features: tuple[str, ...] | None = No
                         sample_temperature: float = 1.0):
     """The organism behind openpi_hooks' monitored policy: replies carry ``safe/feature/...``
     (and a SAFE score when ``detector`` is given), exactly as the feature server's do."""
-    monitor = None
-    if detector is not None:
-        monitor = load_monitor(detector)
-    return MonitoredPolicy(load_policy(ckpt_dir, step=step, seed=seed), monitor=monitor, features=features,
-                           num_samples=num_samples, sample_temperature=sample_temperature)
+    return factory.build(factory.PolicyOptions(
+        policy=factory.Organism(dir=Path(ckpt_dir), seed=seed, step=step), features=features,
+        detector=None if detector is None else Path(detector), num_samples=num_samples,
+        sample_temperature=sample_temperature))

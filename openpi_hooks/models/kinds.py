@@ -32,6 +32,8 @@ import dataclasses
 import inspect
 from typing import Any, Literal, get_args
 
+from openpi_hooks.models import guards
+
 StockName = Literal["pi0", "pi05", "pi0_fast"]
 """openpi's ``ModelType`` values: the stock kinds (``tests/test_model_kinds.py`` holds them to openpi's enum)"""
 STOCK_NAMES: tuple[str, ...] = get_args(StockName)
@@ -119,8 +121,6 @@ class ModelKind:
     def sampling_kwargs(self, model, sample_kwargs: dict) -> dict:
         """``sample_kwargs`` with the static size filled from the model's own ``sample_actions`` default, so the
         feature sampler runs exactly what ``Policy.infer`` would (a subclass may change it)."""
-        from openpi_hooks.models import guards
-
         if self.size_kwarg not in sample_kwargs:
             default = inspect.signature(type(model).sample_actions).parameters[self.size_kwarg].default
             if not isinstance(default, int):

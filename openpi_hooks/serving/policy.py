@@ -36,7 +36,7 @@ from openpi.models import model as _model
 from openpi.policies import policy as _policy
 
 from openpi_hooks.models import features as hook_features
-from openpi_hooks.models import guards, kinds
+from openpi_hooks.models import kinds, openpi_policy
 from openpi_hooks.serving import fused_step
 from openpi_hooks.serving.drift_watch import DriftWatch
 from openpi_hooks.serving.episodes import DEFAULT_EPISODE_IDLE_S, Session, next_episode
@@ -84,12 +84,7 @@ class MonitoredPolicy(_policy.BasePolicy):
         ``clock``: the time source of that rule (tests pass a fake one); ``online``: the band state
         that reported outcomes update (needs a monitor); ``on_flag``: what a flag does (default: report);
         ``drift``: the deployment-drift alarm each finished episode updates (needs a monitor)."""
-        guards.require_attrs(
-            policy, ["_model", "_input_transform", "_output_transform", "_sample_kwargs", "_rng", "metadata"],
-            "openpi Policy",
-        )
-        if getattr(policy, "_is_pytorch_model", False):
-            raise TypeError("MonitoredPolicy needs an openpi JAX model; this Policy wraps a PyTorch model")
+        parts = openpi_policy.parts(policy)  # openpi's private attributes, read in one place
         if on_monitor_error not in ("flag", "ignore"):
             raise ValueError(f"on_monitor_error must be 'flag' or 'ignore', got {on_monitor_error!r}")
         if num_samples < 0:
@@ -103,19 +98,20 @@ class MonitoredPolicy(_policy.BasePolicy):
         self._lock = threading.Lock()
         self.base_policy = policy
         """the wrapped openpi ``Policy`` (its transforms and metadata are used as they are)"""
-        model = policy._model
+        self.model = model = parts.model
+        """the openpi model it samples"""
         self.model_kind = kinds.for_model(model)
         """the model's kind adapter (:mod:`openpi_hooks.models.kinds`)"""
         self.kind = self.model_kind.name
         check_sampler(model)  # an overridden sample_actions would be silently bypassed
-        sample_kwargs = self.model_kind.sampling_kwargs(model, dict(policy._sample_kwargs))
-        self.rng = policy._rng
+        sample_kwargs = self.model_kind.sampling_kwargs(model, parts.sample_kwargs)
+        self.rng = openpi_policy.rng(policy)
         """the sampling key: each call splits it (the self-check sets it to compare with openpi)"""
-        self._base_rng = policy._rng  # reseed() derives every episode's stream from it
+        self._base_rng = self.rng  # reseed() derives every episode's stream from it
         flag_on_error = on_monitor_error == "flag"
         self.on_monitor_error = on_monitor_error
         self.num_samples = int(num_samples)
-        sampler_options = self.model_kind.sampler_options(model, policy._output_transform, entropy_vocab)
+        sampler_options = self.model_kind.sampler_options(model, parts.output_transform, entropy_vocab)
         self.feature_set = hook_features.FeatureSet.create(self.model_kind, features,
                                                            self.model_kind.feature_width(model))
         self.monitor = monitor
@@ -137,7 +133,8 @@ class MonitoredPolicy(_policy.BasePolicy):
                               "online calibration moves: make the reference with --statistic max_score")
         self.drift = drift
         self._online_episodes = OnlineEpisodes(online, running, monitor_error=self.monitor_error)
-        self._replies = Replies(output_transform=policy._output_transform, monitor=monitor,
+        self._input_transform = parts.input_transform
+        self._replies = Replies(output_transform=parts.output_transform, monitor=monitor,
                                 monitor_error=self.monitor_error, flag_on_error=flag_on_error)
         self.input_signature = InputSignature()
         self._default_session = Session()
@@ -147,7 +144,7 @@ class MonitoredPolicy(_policy.BasePolicy):
             raise ConfigError(f"--on-flag {self.on_flag.mode} needs a detector that runs on this model"
                               + (f" ({self.monitor_error})" if self.monitor_error else ""))
         check_policy(self.on_flag, kind=self.model_kind, model=model, sample_kwargs=sample_kwargs)
-        self._halts = Halts(hold_for(policy._output_transform)) if self.on_flag.mode == "halt" else None
+        self._halts = Halts(hold_for(parts.output_transform)) if self.on_flag.mode == "halt" else None
         self._step = fused_step.FusedStep(
             model, kind=self.model_kind, sample_kwargs=sample_kwargs, sampler_options=sampler_options,
             feature_set=self.feature_set, num_samples=self.num_samples, temperature=self.sample_temperature,
@@ -243,7 +240,7 @@ class MonitoredPolicy(_policy.BasePolicy):
         check_request(request)
         obs = {k: v for k, v in obs.items() if not wire.is_safe_key(k)}
         prompt = prompt_of(obs)
-        inputs = transform_inputs(obs, self.base_policy._input_transform)
+        inputs = transform_inputs(obs, self._input_transform)
         signature = self.input_signature.check(inputs)
         self.rng, sample_rng = jax.random.split(self.rng)
         if noise is not None:

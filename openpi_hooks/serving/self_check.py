@@ -20,7 +20,7 @@ import logging
 import jax
 import numpy as np
 
-from openpi_hooks.models import jax_cache
+from openpi_hooks.models import jax_cache, openpi_policy
 from openpi_hooks.serving.episodes import Session
 from openpi_hooks.serving.policy import MonitoredPolicy
 from openpi_hooks.serving.sampler_check import HOOK_COMPATIBLE, SelfCheckError, check_sampler
@@ -41,7 +41,7 @@ def check_actions(policy: MonitoredPolicy, example: dict) -> float:
     if policy.on_flag.mode == "resample":
         policy = MonitoredPolicy(policy.base_policy, features=policy.feature_set.names)
     base = policy.base_policy
-    base_rng, hooked_rng = base._rng, policy.rng
+    base_rng, hooked_rng = openpi_policy.rng(base), policy.rng
     try:
         # openpi's path compiled with the persistent cache off: JAX 0.5.3's cache can hand openpi's own
         # Policy.infer a loaded executable that returns other actions while the hooked path is
@@ -51,7 +51,8 @@ def check_actions(policy: MonitoredPolicy, example: dict) -> float:
         policy.rng = base_rng
         got = np.asarray(policy.infer(dict(example), session=Session(name="self-check"))["actions"])
     finally:
-        base._rng, policy.rng = base_rng, hooked_rng
+        openpi_policy.set_rng(base, base_rng)
+        policy.rng = hooked_rng
     if want.shape != got.shape:
         raise SelfCheckError(f"self-check: hooked actions have shape {got.shape}, openpi's Policy.infer {want.shape}")
     delta = float(np.max(np.abs(want.astype(np.float64) - got.astype(np.float64)))) if want.size else 0.0
@@ -65,7 +66,7 @@ def check_actions(policy: MonitoredPolicy, example: dict) -> float:
 
 def run(policy: MonitoredPolicy, example: dict | None) -> None:
     """All checks (``example``: None skips the actions check, with a warning)."""
-    check_sampler(policy.base_policy._model)
+    check_sampler(policy.model)
     check_detector(policy)
     if example is None:
         logger.warning("self-check: no example observation for this policy's inputs; actions not compared")

@@ -202,20 +202,19 @@ def load_policy(ckpt_dir: Path, *, step: int | None = None, seed: int = 0, num_f
                 default_prompt: str | None = None):
     """openpi ``Policy`` over the organism in ``ckpt_dir`` (compact or full), with the transforms it was
     trained with; ``num_flow_steps`` applies to π0 / π0.5 (π0-FAST decodes its model's default tokens)."""
-    from openpi.policies import policy as _policy
+    from openpi_hooks.models import openpi_policy
 
     o = load(ckpt_dir, step)
     spec = o.spec
-    policy = _policy.Policy(
+    return openpi_policy.make(
         o.model(),
         transforms=[*_default_prompt(default_prompt),
                     *_model_lib.input_transforms(spec, o.norm_stats, o.tokenizer_path, codec=o.codec)],
         output_transforms=_model_lib.output_transforms(spec, o.norm_stats, o.tokenizer_path, codec=o.codec),
         sample_kwargs={"num_steps": num_flow_steps} if not spec.fast else {},
         metadata={"organism": str(Path(ckpt_dir).resolve()), "organism_step": o.step, "organism_kind": spec.kind},
+        seed=seed,
     )
-    policy._rng = jax.random.key(seed)  # openpi's Policy evaluates `rng or key(0)`, which a key cannot answer
-    return policy
 
 
 def _default_prompt(prompt: str | None) -> list:

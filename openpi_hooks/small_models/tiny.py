@@ -41,7 +41,7 @@ from openpi.models import tokenizer as _tokenizer
 from openpi.policies import libero_policy as _libero_policy
 from openpi.policies import policy as _policy
 
-from openpi_hooks.models import kinds
+from openpi_hooks.models import kinds, openpi_policy
 from openpi_hooks.models.jax_cache import persistent_cache_disabled  # noqa: F401  (re-exported for tests/benchmarks)
 from openpi_hooks.small_models.local_tokenizer import DEFAULT_VOCAB_SIZE as TINY_VOCAB_SIZE
 from openpi_hooks.small_models.local_tokenizer import (
@@ -276,16 +276,14 @@ def make_tiny_libero_policy(
         model_outputs = [
             _transforms.ExtractFASTActions(tok, action_horizon=cfg.action_horizon, action_dim=cfg.action_dim)
         ]
-    policy = _policy.Policy(
+    return openpi_policy.make(
         model,
         transforms=[_libero_policy.LiberoInputs(model_type=model_type), *model_inputs],
         output_transforms=[*model_outputs, _libero_policy.LiberoOutputs()],
         sample_kwargs=sample_kwargs,
         metadata={"tiny": kind},
+        seed=seed,
     )
-    # openpi's Policy evaluates `rng or key(0)`, which a key array cannot answer: set it afterwards
-    policy._rng = jax.random.key(seed)
-    return policy
 
 
 # ----------------------------------------------------------------------------- helpers
