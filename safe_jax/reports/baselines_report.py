@@ -74,7 +74,7 @@ def newer_metrics_table(results: BaselineRun) -> str:
         f"Calibration and alarm metrics on eval-unseen at α = {alpha:g}, mean ± std over splits "
         "(definitions: docs/fidelity.md). Brier score and ECE (12 equal-mass bins) of the per-call failure "
         f"probability, over every valid call; {NOT_APPLICABLE} for a method whose score is not a probability "
-        "(a distance, an entropy or an error: only TDQC's is one). Bal-acc ×100 of the CP band's flags "
+        "(a distance, an entropy or an error: only TDQC's and ActProbe's are). Bal-acc ×100 of the CP band's flags "
         "(the CP columns' flag rule), TWA ×100: the same flags, a caught failure counting 1 − t_flag / T.",
         "",
         "| Method | bal-acc @α | TWA @α | Brier / ECE |",
