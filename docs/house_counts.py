@@ -3,8 +3,9 @@
 
 Import cycles and imports against the arrows (every ``import`` of the three packages, at module
 level or inside a function, is an edge to the project module it names), the largest modules,
-function-level imports, array types defined more than once, README lines, and the files a change
-scenario touches (a new model kind: :func:`model_kind_files`). The order the arrows follow is
+function-level imports, array types defined more than once, README lines, and the files each change
+scenario touches: a new model kind (:func:`model_kind_files`), a new flag rule (:func:`flag_rule_files`) and
+a new baseline row (:func:`baseline_row_files`). The order the arrows follow is
 :data:`ORDER`; ``tests/test_house.py`` holds the rules to it.
 """
 
@@ -146,6 +147,65 @@ def model_kind_files(root: Path) -> list[str]:
     return sorted(found)
 
 
+def _code_nodes(path: Path):
+    """The AST nodes of a module, docstrings aside (a docstring may name anything)."""
+    tree = ast.parse(path.read_text())
+    docs = {id(n.body[0].value) for n in ast.walk(tree)
+            if isinstance(n, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef) and n.body
+            and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    return [n for n in ast.walk(tree) if id(n) not in docs]
+
+
+def _tracked(root: Path, *patterns: str) -> list[Path]:
+    out = subprocess.check_output(["git", "ls-files", *patterns], cwd=root, text=True)
+    return [root / rel for rel in out.split() if (root / rel).exists()]
+
+
+FLAG_RULE_NAMES = ("above", "at_or_above")  # safe_jax.method.conformal.FLAG_RULES
+
+
+def flag_rule_files(root: Path) -> list[str]:
+    """The files a new flag rule touches: those whose code spells a rule's name or compares a score with a
+    band or threshold itself (``s > band``) instead of calling ``conformal.flags``."""
+    found = []
+    for path in _tracked(root, "safe_jax/*.py", "openpi_hooks/*.py", "libero_runner/*.py", "benchmarks/*.py"):
+        for node in _code_nodes(path):
+            spells = isinstance(node, ast.Constant) and node.value in FLAG_RULE_NAMES
+            sides = (node.left, *node.comparators) if isinstance(node, ast.Compare) else ()
+            compares = (any(isinstance(op, ast.Gt | ast.GtE) for op in getattr(node, "ops", ()))
+                        and not any(isinstance(x, ast.Constant) for x in sides)  # a range check, not a flag
+                        and any(w in ast.unparse(x).lower() for x in sides for w in ("band", "threshold")))
+            if spells or compares:
+                found.append(str(path.relative_to(root)))
+                break
+    return sorted(found)
+
+
+def baseline_row_files(root: Path) -> list[str]:
+    """The files a new baseline row touches beside its own detector module: those that define registry
+    entries (``Baseline(key=...)``) and those whose code lists two or more baseline keys in one tuple, list,
+    set or dict (a table that enumerates the rows)."""
+    files = _tracked(root, "safe_jax/*.py", "openpi_hooks/*.py", "libero_runner/*.py", "benchmarks/*.py")
+    keys, defining = set(), set()
+    for path in files:
+        for node in _code_nodes(path):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "Baseline":
+                for kw in node.keywords:
+                    if kw.arg == "key" and isinstance(kw.value, ast.Constant):
+                        keys.add(kw.value.value)
+                        defining.add(str(path.relative_to(root)))
+    found = set(defining)
+    for path in files:
+        for node in _code_nodes(path):
+            if isinstance(node, ast.Dict):
+                node = ast.Tuple(elts=[k for k in node.keys if k is not None])
+            if (isinstance(node, ast.Tuple | ast.List | ast.Set)
+                    and sum(isinstance(v, ast.Constant) and v.value in keys for v in node.elts) >= 2):
+                found.add(str(path.relative_to(root)))
+                break
+    return sorted(found)
+
+
 def counts(root: Path) -> dict:
     mods = project_files(root)
     graph, nested = import_graph(mods)
@@ -155,11 +215,13 @@ def counts(root: Path) -> dict:
         "modules": len(mods),
         "import_cycles": cycles(graph),
         "imports_against_the_arrows": sorted([m, t] for m in graph for t in graph[m] if rank(t) > rank(m)),
-        "largest_modules": [[m, n] for n, m in lines[:5]],
+        "largest_modules": [[m, n] for n, m in lines[:10]],
         "function_level_imports": len(nested),
         "array_types_defined_twice": sorted(name for name, k in types.items() if k > 1),
         "readme_lines": len((root / "README.md").read_text().splitlines()),
         "files_a_new_model_kind_touches": model_kind_files(root),
+        "files_a_new_flag_rule_touches": flag_rule_files(root),
+        "files_a_new_baseline_row_touches": baseline_row_files(root),
     }
 
 
@@ -199,6 +261,12 @@ def main() -> None:
     print(f"README lines: {result['readme_lines']}")
     kind_files = result["files_a_new_model_kind_touches"]
     print(f"files a new model kind touches (branch on or list the kinds): {len(kind_files)}", " ".join(kind_files))
+    rule_files = result["files_a_new_flag_rule_touches"]
+    print(f"files a new flag rule touches (spell a rule or compare with a band): {len(rule_files)}",
+          " ".join(rule_files))
+    row_files = result["files_a_new_baseline_row_touches"]
+    print(f"files a new baseline row touches beside its detector (registries, tables of rows): {len(row_files)}",
+          " ".join(row_files))
 
 
 if __name__ == "__main__":
