@@ -190,3 +190,58 @@ def test_store_is_readable_with_numpy_alone(tmp_path):
                         __meta__=np.array(json.dumps(meta)))
     b = S.load_rollouts(tmp_path)
     assert b.labels.tolist() == [1] and b.dim == 5 and b.feature_name == "openvla:token=last"
+
+
+def test_half_precision_stores_the_large_arrays_at_float16_and_reads_float32(tmp_path):
+    meta, arrays = _episode(0, 0, T=6)
+    arrays["samples/actions"] = np.random.default_rng(1).normal(size=(6, 4, 3, 7)).astype(np.float32)
+    arrays["observation/state"] = np.random.default_rng(2).normal(size=(6, 8)).astype(np.float32) * 1e6
+    S.RolloutWriter(tmp_path, half_precision=True).write_episode(meta, arrays)
+    with np.load(tmp_path / "episodes" / "task000_ep0000.npz") as raw:  # on disk
+        assert raw["actions"].dtype == raw["samples/actions"].dtype == raw["feature/f:token=mean"].dtype == np.float16
+        assert raw["observation/state"].dtype == np.float32 and raw["env_step"].dtype.kind == "i"
+    _, back = S.read_episode(tmp_path / "episodes" / "task000_ep0000.npz")
+    for k in ("actions", "samples/actions", "feature/f:token=mean"):
+        assert back[k].dtype == np.float32
+        np.testing.assert_allclose(back[k], arrays[k], rtol=2**-11, atol=2**-24)
+        assert not np.array_equal(back[k], arrays[k])  # it was rounded, so the test sees the float16 path
+    np.testing.assert_array_equal(back["observation/state"], arrays["observation/state"])
+    b = S.load_rollouts(tmp_path, extras=("samples/actions",))
+    assert b.features.dtype == b.extras["samples/actions"].dtype == np.float32
+    # a value float16 cannot hold is refused before a byte is written, not stored as inf
+    meta, arrays = _episode(0, 1)
+    arrays["actions"][0, 0, 0] = 7e4
+    with pytest.raises(S.StoreError, match="beyond float16's range"):
+        S.RolloutWriter(tmp_path, half_precision=True).write_episode(meta, arrays)
+    assert not (tmp_path / "episodes" / "task000_ep0001.npz").exists()
+
+
+def test_first_last_features_are_derived_from_their_halves_bit_for_bit(tmp_path):
+    import jax.numpy as jnp
+
+    from safe_jax.rollouts.features import FeatureSpec
+
+    # [diff, hori, d] stacks aggregated by the hook's own code: the reference for every derived name
+    stacks = np.random.default_rng(3).normal(size=(2, 7, 5, 4, 6)).astype(np.float32)  # [episode, T, diff, hori, d]
+    ops = ("first", "last", "first_last")
+    every = [f"src:hori={h},diff={d}" for h in ops for d in ops] + ["src:hori=mean,diff=last"]
+
+    def feature(name, ep):
+        return np.asarray(FeatureSpec.parse(name).apply(jnp.asarray(stacks[ep]), ("diff", "hori")))
+
+    plain = [n for n in every if "first_last" not in n]
+    w = S.RolloutWriter(tmp_path)
+    for ep in range(2):
+        meta, arrays = _episode(0, ep, T=7)
+        arrays = {k: v for k, v in arrays.items() if not k.startswith("feature/")}
+        w.write_episode(meta, {**arrays, **{f"feature/{n}": feature(n, ep) for n in plain}})
+    assert S.derived_features(plain) == set(every) - set(plain)
+    assert set(S.available_features(tmp_path)) == set(every)
+    for name in every:
+        b = S.load_rollouts(tmp_path, name)
+        for ep in range(2):
+            np.testing.assert_array_equal(b.features[ep], feature(name, ep), err_msg=name)
+    # a pair needs both halves; a concat after the pair interleaves columns, so it is never derived
+    assert S.derived_features(["src:hori=first,diff=last"]) == set()
+    assert S.derived_features(["s:a=first,b=concat2", "s:a=last,b=concat2"]) == set()
+    assert S.derived_features(["not an aggregation", "s:a=first", "s:a=last"]) == {"s:a=first_last"}

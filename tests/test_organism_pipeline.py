@@ -15,6 +15,7 @@ import pytest
 import tyro
 
 from libero_runner.organism import pipeline as P
+from safe_jax.rollouts import store
 from safe_jax.rollouts.store import RolloutWriter, read_manifest
 
 
@@ -127,9 +128,8 @@ def _config_of(argv: tuple[str, ...]):
         return {"demos": cli.Demos, "summary": cli.Summary, "compact": cli.Compact,
                 "rollouts": cli.Rollouts}[argv[1]], argv[2:]
     from safe_jax.commands.evaluate import Evaluate
-    from safe_jax.commands.merge import Merge
 
-    return {"merge": Merge, "evaluate": Evaluate}[argv[0]], argv[1:]
+    return {"evaluate": Evaluate}[argv[0]], argv[1:]
 
 
 @pytest.mark.openpi
@@ -147,6 +147,11 @@ def test_every_command_of_the_real_chain_parses(tmp_path):
             if argv[:2] == ("organism", "rollouts"):
                 assert parsed.num_samples == P.NUM_SAMPLES and parsed.features
                 assert parsed.sample_temperature == (0.5 if "pi0_fast" in stage.name else 1.0)
+                # the store is a committed product, written as it grows, compact, and holds every searched feature
+                assert parsed.half_precision and parsed.out in stage.products
+                kind = stage.name.split(":")[1]
+                assert set(P.SEARCHED[kind]) <= {*parsed.features, *store.derived_features(parsed.features)}
+                assert len(parsed.features) < len(P.SEARCHED[kind]) or kind == "pi0_fast"
     fast = next(s for s in chain if s.name == "bc:pi0_fast")
     train = tyro.cli(_config_of(fast.commands[0])[0], args=list(fast.commands[0][2:]))
     assert train.model.kind == "pi0_fast" and train.model.action_dim == 7

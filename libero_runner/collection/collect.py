@@ -34,7 +34,7 @@ def collect(
     and policy (single-process only; for tests)."""
     items = plan_work(args)
     try:
-        writer = RolloutWriter(args.out)
+        writer = RolloutWriter(args.out, half_precision=args.half_precision)
     except OSError as e:
         raise CollectError(f"cannot create the rollout store {args.out}: {e}") from e
     todo = pending_work(items, writer, retry_errors=args.retry_errors)

@@ -65,6 +65,9 @@ class CollectArgs:
     """Ask the server for its aggregated features (``safe/return_features``)."""
     retry_errors: bool = False
     """Re-run episodes stored with an error instead of skipping them."""
+    half_precision: bool = False
+    """Store the features, action chunks and K samples as float16 (about half the bytes; read back as
+    float32, each value within a relative 2**-11 of what the policy returned)."""
     max_consecutive_errors: int = 5
     """Stop when this many episodes in a row end in an error (a broken setup, not bad luck)."""
     render_every_step: bool = False

@@ -118,6 +118,8 @@ class Rollouts:
     reply then carries its score, threshold and flag, which the store keeps as monitor/*"""
     seed: int = 7
     video: bool = False
+    half_precision: bool = False
+    """store the features, action chunks and K samples as float16 (`safe-jax collect --half-precision`)"""
     quiet: bool = False
     log: Path | None = None
 
@@ -301,7 +303,7 @@ def run_rollouts(args: Rollouts) -> int:
     cargs = CollectArgs(
         out=args.out, suite=args.suite, tasks=args.tasks, episodes_per_task=args.episodes_per_task,
         episodes=args.episodes, max_steps=args.max_steps, seed=args.seed, video=args.video,
-        quiet=args.quiet or not show_bar(),
+        half_precision=args.half_precision, quiet=args.quiet or not show_bar(),
         policy=PolicySpec(config="organism", dir=str(Path(args.policy).resolve())),
     )
     t0 = time.perf_counter()

@@ -1,11 +1,13 @@
 """``safe-jax organism pipeline``: the organism v3 as a list of stages that outlives any one machine.
 
 Each stage is a list of ``safe-jax`` commands that already exist (``organism demos | train | compact |
-rollouts``, ``merge``, ``evaluate``) with the paths it reads and the paths it makes. Large
-intermediates (the demos, full BC checkpoints, raw rollouts) go to a cache folder outside the work
-tree (``--cache``, default ``$SAFE_JAX_CACHE/organism`` or ``~/.cache/safe-jax/organism``); small
-products go to ``--products`` (default ``organisms/``, committed with the repository, not shipped in
-the wheel). A stage is done when its record ``PRODUCTS/stages/<stage>.json`` exists and every
+rollouts``, ``evaluate``) with the paths it reads and the paths it makes. Large intermediates (the
+demos, full BC checkpoints) go to a cache folder outside the work tree (``--cache``, default
+``$SAFE_JAX_CACHE/organism`` or ``~/.cache/safe-jax/organism``); small products go to ``--products``
+(default ``organisms/``, committed with the repository, not shipped in the wheel). The rollout
+stores are products too, written there episode by episode at half precision and without the
+``first_last`` features the store derives from their halves, so the episodes committed so far
+survive a new machine. A stage is done when its record ``PRODUCTS/stages/<stage>.json`` exists and every
 product it lists is present with the sha256 recorded there; the record also keeps each run's wall
 time and load, so a stage that spans several stretches of work says what each cost.
 
@@ -29,6 +31,7 @@ import time
 
 from openpi_hooks.models import kinds
 from safe_jax.evaluation import presets
+from safe_jax.rollouts import store
 from safe_jax.shared import atomic, output_lock
 from safe_jax.shared.errors import ConfigError, OutputBusyError, SafeJaxError
 
@@ -46,12 +49,22 @@ ROLLOUT_ARGS = {"pi0": (), "pi05": (), "pi0_fast": ("--sample-temperature", "0.5
 TRAIN_ARGS = {"pi0": (), "pi05": ("--kind", "pi05"),
               "pi0_fast": ("--kind", "pi0_fast", "--action-dim", "7", "--max-token-len", "128")}
 _PI0_AGGS = (*(f.split(":", 1)[1] for f in presets.get("pi0-libero").features()), "hori=mean,diff=last")
-FEATURES = {"pi0": tuple(f"pi0/pre_velocity:{a}" for a in _PI0_AGGS),
+SEARCHED = {"pi0": tuple(f"pi0/pre_velocity:{a}" for a in _PI0_AGGS),
             "pi05": tuple(f"pi05/pre_velocity:{a}" for a in _PI0_AGGS),
             "pi0_fast": presets.get("pi0fast-libero").features()}
+
+
+def recorded(features: Sequence[str]) -> tuple[str, ...]:
+    """What a rollout records of ``features``: not the ``first_last`` ones its store derives from halves it holds."""
+    plain = tuple(f for f in features if "first_last" not in f)
+    derivable = store.derived_features(plain)
+    return tuple(f for f in features if f in plain or f not in derivable)
+
+
+FEATURES = {kind: recorded(names) for kind, names in SEARCHED.items()}
 # What earlier runs of the same commands cost on this project's 2-core CPU (docs/organism.md), shown until a
 # stage's own record has a measured figure.
-ESTIMATE_MIN = {"demos": 30, "bc": 45, "rollouts:libero_object": 50, "rollouts": 12, "stores": 1, "evaluate": 40}
+ESTIMATE_MIN = {"demos": 30, "bc": 45, "rollouts:libero_object": 50, "rollouts": 12, "evaluate": 40}
 
 
 class PipelineError(SafeJaxError, RuntimeError):
@@ -84,7 +97,8 @@ DETECTOR_FEATURE = {"pi0": "pi0/pre_velocity:hori=first,diff=last", "pi05": "pi0
 
 def stages(cache: Path, products: Path) -> list[Stage]:
     """The v3 chain: demos -> bc:KIND (every kind, while the demos are in this machine's cache) ->
-    rollouts:KIND:SUITE (from the committed compact checkpoint, on any machine) -> stores:KIND -> evaluate:KIND."""
+    rollouts:KIND:SUITE (from the committed compact checkpoint, on any machine, into the committed store
+    ``stores/KIND/SUITE``) -> evaluate:KIND."""
     demos = cache / "demos"
     logs = products / "logs"
     out = [Stage("demos", (
@@ -100,23 +114,20 @@ def stages(cache: Path, products: Path) -> list[Stage]:
             ("organism", "compact", "--checkpoint", str(full), "--out", str(compact), "--overwrite")),
             inputs=(demos,), cache=(full,), products=(compact, logs / f"bc_{kind}.log")))
     for kind in KINDS:
-        compact, stores = products / kind, products / "stores" / kind
-        for suite, tasks, episodes in SUITES:
+        compact = products / kind
+        suites = [products / "stores" / kind / suite for suite, _, _ in SUITES]
+        for (suite, tasks, episodes), out_store in zip(SUITES, suites, strict=True):
             out.append(Stage(f"rollouts:{kind}:{suite}", (
-                ("organism", "rollouts", "--policy", str(compact), "--out", str(cache / "rollouts" / kind / suite),
+                ("organism", "rollouts", "--policy", str(compact), "--out", str(out_store), "--half-precision",
                  "--suite", suite, "--tasks", tasks, "--episodes", episodes, "--num-samples", str(NUM_SAMPLES),
                  *ROLLOUT_ARGS[kind], "--quiet", "--features", *FEATURES[kind],
                  "--log", str(logs / f"rollouts_{kind}_{suite}.log")),),
-                inputs=(compact,), cache=(cache / "rollouts" / kind / suite,),
-                products=(logs / f"rollouts_{kind}_{suite}.log",)))
-        shards = [cache / "rollouts" / kind / suite for suite, _, _ in SUITES]
-        out.append(Stage(f"stores:{kind}", tuple(("merge", str(s), "--out", str(stores / s.name)) for s in shards),
-                         inputs=tuple(shards), products=(stores,)))
-        base, *shifted = (stores / suite for suite, _, _ in SUITES)
+                inputs=(compact,), products=(out_store, logs / f"rollouts_{kind}_{suite}.log")))
+        base, *shifted = suites
         out.append(Stage(f"evaluate:{kind}", (
             ("evaluate", "--store", str(base), "--feature", DETECTOR_FEATURE[kind], "--methods", "all",
              "--shift-stores", *map(str, shifted), "--out", str(products / "eval" / kind)),),
-            inputs=(stores,), products=(products / "eval" / kind,)))
+            inputs=tuple(suites), products=(products / "eval" / kind,)))
     return out
 
 

@@ -142,3 +142,17 @@ class FeatureSpec:
         for _, op in self.axes:
             d *= output_multiplier(op)
         return d
+
+    def halves(self) -> tuple[FeatureSpec, FeatureSpec] | None:
+        """The two features this one concatenates, when it is such a pair: its last ``first_last`` axis
+        read as ``first``, then as ``last``. Each later op reduces columns one by one, so it keeps that
+        split; a later ``concatK`` interleaves the columns, and then (or with no ``first_last``) None."""
+        pairs = [i for i, (_, op) in enumerate(self.axes) if op == "first_last"]
+        if not pairs or any(output_multiplier(op) > 1 for _, op in self.axes[pairs[-1] + 1:]):
+            return None
+        i, axis = pairs[-1], self.axes[pairs[-1]][0]
+
+        def with_op(op: str) -> FeatureSpec:
+            return dataclasses.replace(self, axes=(*self.axes[:i], (axis, op), *self.axes[i + 1:]))
+
+        return with_op("first"), with_op("last")

@@ -26,6 +26,10 @@ An episode file holds per-policy-call arrays (leading axis ``T`` = number of pol
 plus ``__meta__`` (a 0-d unicode array holding the episode's JSON metadata, so a file is
 self-describing). Only numpy and json are needed to write a store; see README "Rollout format".
 
+A float array may be stored at half precision (float16: a writer's ``half_precision``, for the
+features, the action chunks and the K samples, which are most of an episode's bytes); readers
+return it as float32, so nothing downstream sees the difference in type.
+
 This module holds the names and rules both sides share: the schema version, the file names, what
 a key may be, and where an episode's file lies (never outside the store).
 """
@@ -45,6 +49,15 @@ MANIFEST = "manifest.jsonl"
 EPISODE_DIR = "episodes"
 FEATURE_PREFIX = "feature/"
 STATE_KEY = "observation/state"
+ACTIONS_KEY, SAMPLES_KEY = "actions", "samples/actions"
+# What a half-precision writer stores as float16: the large per-call arrays; states, privileged
+# simulator state and monitor outputs stay as given.
+HALF_PRECISION_ARRAYS = (FEATURE_PREFIX, SAMPLES_KEY, ACTIONS_KEY)
+
+
+def half_precision_array(name: str) -> bool:
+    """Whether a half-precision writer stores array ``name`` as float16 (when it is a float array)."""
+    return name.startswith(HALF_PRECISION_ARRAYS)
 
 # The ranges the readers store ids in: task ids as int32 (RolloutBatch.task_ids), episode indices as int64.
 ID_RANGES = {"task_id": (-(2**31), 2**31 - 1), "episode_index": (-(2**63), 2**63 - 1)}

@@ -202,6 +202,11 @@ def _check_header(z: np.lib.npyio.NpzFile, name: str, inflated: int, where: str)
         raise StoreError(f"{where}: feature {name!r} has dtype {dtype}; features must be real floats")
 
 
+def _widened(arr: np.ndarray) -> np.ndarray:
+    """A half-precision array (a writer's ``half_precision``) as float32, every other array as stored."""
+    return arr.astype(np.float32) if arr.dtype == np.float16 else arr
+
+
 def read_episode(path: str | os.PathLike, *, num_steps: int | None = None) -> tuple[dict, dict[str, np.ndarray]]:
     """(metadata, arrays) of one episode file, validated. The key is the file's stem.
 
@@ -254,7 +259,7 @@ def _read_open_episode(f, path: Path, num_steps: int | None) -> tuple[dict, dict
             for name in z.files:
                 if name != "__meta__":
                     _check_header(z, name, sizes[name], where)
-            arrays = {k: z[k] for k in z.files if k != "__meta__"}
+            arrays = {k: _widened(z[k]) for k in z.files if k != "__meta__"}
     except StoreError:
         raise
     except Exception as e:

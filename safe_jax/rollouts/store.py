@@ -10,6 +10,7 @@ This module itself turns a store into one padded batch of one feature.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+import dataclasses
 import os
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from safe_jax.rollouts.batch import RolloutBatch
+from safe_jax.rollouts.features import FeatureSpec
 from safe_jax.rollouts.layout import (
     EPISODE_DIR,
     FEATURE_PREFIX,
@@ -71,12 +73,59 @@ def available_features(root: str | os.PathLike, *, include_errors: bool = False)
 
 
 def _common_features(recs: Sequence[dict], root) -> list[str]:
+    """The features every record has, and the ``first_last`` aggregations their halves make
+    (``derived_features``): a store need not hold a concatenation it holds both parts of."""
     if not recs:
         raise StoreError(f"store {root} holds no (error-free) episodes")
     common = set(recs[0].get("features", []))
     for r in recs[1:]:
         common &= set(r.get("features", []))
-    return sorted(common)
+    return sorted(common | derived_features(common))
+
+
+def _halves(name: str) -> tuple[str, str] | None:
+    try:
+        parts = FeatureSpec.parse(name).halves()
+    except ValueError:  # a foreign writer's name that is no aggregation spec: stored, never derived
+        return None
+    return None if parts is None else (parts[0].name, parts[1].name)
+
+
+def _pairs_with(name: str) -> set[str]:
+    """The ``first_last`` features ``name`` may be a half of: one of its first/last axes made first_last."""
+    try:
+        spec = FeatureSpec.parse(name)
+    except ValueError:
+        return set()
+    return {dataclasses.replace(spec, axes=(*spec.axes[:i], (axis, "first_last"), *spec.axes[i + 1:])).name
+            for i, (axis, op) in enumerate(spec.axes) if op in ("first", "last")}
+
+
+def derived_features(stored: Iterable[str]) -> set[str]:
+    """The ``first_last`` features not in ``stored`` whose two halves are, stored or derived in turn
+    (``hori=first_last,diff=first_last`` from the two ``hori=first_last`` ones): ``source:hori=first_last,
+    diff=last`` is ``source:hori=first,diff=last`` then ``source:hori=last,diff=last``, column for column,
+    as the hook's aggregation concatenates them."""
+    have, derived, frontier = set(stored), set(), set(stored)
+    while frontier:
+        new = set()
+        for cand in set().union(*map(_pairs_with, frontier)) - have - derived:
+            halves = _halves(cand)
+            if halves and all(h in have or h in derived or h in new for h in halves):
+                new.add(cand)
+        derived |= new
+        frontier = new
+    return derived
+
+
+def feature_array(arrays: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+    """Feature ``name`` of one episode's arrays [T, d]: as stored, or concatenated from its halves."""
+    if FEATURE_PREFIX + name in arrays:
+        return arrays[FEATURE_PREFIX + name]
+    halves = _halves(name)
+    if halves is None:
+        raise StoreError(f"the episode has no feature {name!r}")
+    return np.concatenate([feature_array(arrays, h) for h in halves], axis=1)
 
 
 def _read_listed(root: Path, rec: Mapping[str, Any]) -> dict[str, np.ndarray]:
@@ -118,7 +167,7 @@ def load_rollouts(
     root = Path(root)
     for r in recs:
         arrays = _read_listed(root, r)
-        x = np.asarray(arrays[FEATURE_PREFIX + feature], dtype=np.float32)
+        x = np.asarray(feature_array(arrays, feature), dtype=np.float32)
         if not np.isfinite(x).all():
             bad = np.argwhere(~np.isfinite(x))[0]
             raise StoreError(f"episode {r['key']}: feature {feature!r} has NaN/inf (first at step {bad[0]})")

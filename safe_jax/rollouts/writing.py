@@ -27,6 +27,7 @@ from safe_jax.rollouts.layout import (
     episode_files,
     episode_key,
     feature_names,
+    half_precision_array,
     valid_key,
 )
 from safe_jax.shared import atomic
@@ -57,10 +58,15 @@ class RolloutWriter:
     Several writer *processes* must use separate stores (shard, then ``merge_stores``); the
     manifest append is a single ``write`` of one line, so a killed process leaves at worst a
     torn final line, which the reader ignores (the episode file is then re-listed on resume).
+
+    ``half_precision`` stores the features, action chunks and K samples as float16 (see
+    :data:`~safe_jax.rollouts.layout.HALF_PRECISION_ARRAYS`): about half an episode's bytes, read
+    back as float32 with a relative rounding error of at most 2**-11.
     """
 
-    def __init__(self, root: str | os.PathLike, *, create: bool = True):
+    def __init__(self, root: str | os.PathLike, *, create: bool = True, half_precision: bool = False):
         self.root = Path(root)
+        self.half_precision = half_precision
         if create:
             check_store_target(self.root)
             try:
@@ -92,7 +98,7 @@ class RolloutWriter:
         if not valid_key(key):
             raise StoreError(f"episode key {key!r} may contain only letters, digits, '_', '-', '.' (no '..')")
         meta_json = json.dumps(meta, sort_keys=True)
-        payload = {k: np.asarray(v) for k, v in arrays.items()}
+        payload = {k: self._stored(k, np.asarray(v)) for k, v in arrays.items()}
         payload["__meta__"] = np.array(meta_json)
         path = self.root / EPISODE_DIR / f"{key}.npz"
         try:
@@ -104,6 +110,16 @@ class RolloutWriter:
         except OSError as e:  # e.g. ENOSPC: say so plainly; the temp file is already removed
             raise StoreError(f"could not write episode {key} to {self.root}: {e}") from e
         return key
+
+
+    def _stored(self, name: str, arr: np.ndarray) -> np.ndarray:
+        if self.half_precision and arr.dtype.kind == "f" and arr.dtype.itemsize > 2 and half_precision_array(name):
+            finite = arr[np.isfinite(arr)]
+            if finite.size and np.abs(finite).max() > np.finfo(np.float16).max:
+                raise StoreError(f"array {name!r} holds values beyond float16's range (|x| > 65504); "
+                                 "store it without half precision")
+            return arr.astype(np.float16)
+        return arr
 
 
 def check_store_target(root: Path) -> None:
