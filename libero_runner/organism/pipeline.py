@@ -301,7 +301,10 @@ def status_markdown(states: Sequence[StageState]) -> str:
                 else f"about {nxt.estimate_min:.0f} min (earlier runs of the same commands)" if nxt.estimate_min
                 else "not measured yet")
         if (so_far := by_name[nxt.name].wall_s) and not by_name[nxt.name].state.startswith("done"):
-            cost += f"; {so_far / 60:.0f} min run so far, which this machine's cache may keep"
+            # a rollout stage's episodes are products (committed); other stages resume from the cache
+            kept = "its products, which a rerun resumes from" if any(p.is_dir() for p in nxt.products) \
+                else "this machine's cache, if it is still there"
+            cost += f"; {so_far / 60:.0f} min run so far, kept in {kept}"
         lines.append(f"\nnext: {nxt.name} ({cost}):")
         lines += [f"  safe-jax {' '.join(argv)}" for argv in nxt.commands]
     return "\n".join(lines)
