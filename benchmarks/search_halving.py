@@ -45,23 +45,29 @@ def _arm(batches, pcfg: ProtocolConfig) -> dict:
     t0 = time.perf_counter()
     row = next(iter(evaluate.run_protocol(batches, pcfg, progress=True).methods.values()))
     wall = time.perf_counter() - t0
-    seen = [s.auc_seen for s in row.per_seed]
-    unseen = [s.auc_unseen for s in row.per_seed]
-    chosen = dict(row.per_seed[0].config)
-    points = [p.config for p in row.per_seed[0].grid_auc_seen]
-    info = row.search.get("halving")
-    epochs = training_epochs(pcfg, row.key)
-    n = len(points) // max(1, len(pcfg.grid.init_seeds))
+    epochs = training_epochs(pcfg.lstm_epochs, pcfg.train.epochs, row.key)
     return {"wall_s": round(wall, 1), "load_start": load0, "load_end": common.load_average(),
-            "config_epochs": info["config_epochs"] if info else n * epochs,
-            "chosen": chosen, "chosen_index": points.index(chosen), "mean_auc_seen": row.search["mean_auc_seen"],
+            **searched(row.to_json(), epochs, len(pcfg.grid.init_seeds))}
+
+
+def searched(method: dict, epochs: int, init_seeds: int) -> dict:
+    """What one SAFE row's search chose and cost, from its metrics.json entry (``MethodResult.to_json``)."""
+    per_seed = method["per_seed"]
+    seen = [s["auc_seen"] for s in per_seed]
+    unseen = [s["auc_unseen"] for s in per_seed]
+    chosen = per_seed[0]["config"]
+    points = [p["config"] for p in per_seed[0]["grid_auc_seen"]]
+    info = method["search"].get("halving")
+    n = len(points) // max(1, init_seeds)
+    return {"config_epochs": info["config_epochs"] if info else n * epochs,
+            "chosen": chosen, "chosen_index": points.index(chosen), "mean_auc_seen": method["search"]["mean_auc_seen"],
             "auc_seen": [float(np.mean(seen)), float(np.std(seen))],
             "auc_unseen": [float(np.mean(unseen)), float(np.std(unseen))],
             "auc_seen_per_split": seen, "rungs": info["rungs"] if info else None}
 
 
-def training_epochs(pcfg: ProtocolConfig, key: str) -> int:
-    return pcfg.lstm_epochs if key == "safe_lstm" and pcfg.lstm_epochs else pcfg.train.epochs
+def training_epochs(lstm_epochs: int | None, epochs: int, key: str) -> int:
+    return lstm_epochs if key == "safe_lstm" and lstm_epochs else epochs
 
 
 def compare(ex: dict, hv: dict) -> dict:
@@ -91,17 +97,20 @@ def markdown(res: dict) -> str:
                          f"{a.get('load_start', ['–'])[0]} → {a.get('load_end', ['–'])[0]} | {a['config_epochs']} | "
                          + (f"lr {c['lr']:g}, λ {c['l2']:g}" + (f", {c['feature'].split(':')[-1]}" if 'feature' in c
                                                                  else "") if c else "–")
-                         + f" | {_pm(a.get('auc_seen'))} | {_pm(a.get('auc_unseen'))} |")
+                         + f" | {pm(a.get('auc_seen'))} | {pm(a.get('auc_unseen'))} |")
         if "compare" in arms:
-            k = arms["compare"]
-            lines.append(f"\n{model}: halving's choice ranks {k['rank_of_halving_choice']} of {k['of']} in the "
-                         f"exhaustive ranking; its eval-seen AUC is "
-                         f"{'inside' if k['halving_seen_in_exhaustive_best_interval'] else 'outside'} the exhaustive "
-                         f"best's seed interval (mean ± std); wall {k['speedup_wall']}x shorter.\n")
+            lines.append("\n" + compare_line(model, arms["compare"]) + "\n")
     return "\n".join(lines) + "\n"
 
 
-def _pm(v) -> str:
+def compare_line(model: str, k: dict) -> str:
+    """:func:`compare`'s verdict as a sentence."""
+    return (f"{model}: halving's choice ranks {k['rank_of_halving_choice']} of {k['of']} in the exhaustive ranking; "
+            f"its eval-seen AUC is {'inside' if k['halving_seen_in_exhaustive_best_interval'] else 'outside'} the "
+            f"exhaustive best's seed interval (mean ± std); wall {k['speedup_wall']}x shorter.")
+
+
+def pm(v) -> str:
     return "–" if not v else f"{v[0]:.4f} ± {v[1]:.4f}"
 
 

@@ -105,3 +105,30 @@ def test_search_halving_benchmark_writes_both_arms_and_their_comparison(tmp_path
     assert 1 <= arms["compare"]["rank_of_halving_choice"] <= 9
     data = json.loads((tmp_path / "out" / "sh.json").read_text())
     assert data["machine"]["cores"] >= 1 and "| mlp | halving |" in (tmp_path / "out" / "sh.md").read_text()
+
+
+def test_search_halving_chain_compares_the_chains_search_reports(tmp_path):
+    from benchmarks import search_halving_chain as chain
+    from libero_runner.organism import pipeline as P
+    from safe_jax.commands import evaluate
+    from safe_jax.rollouts import synthetic
+
+    products = tmp_path / "organisms"
+    base = products / "stores" / "pi0" / "libero_object"
+    synthetic.write_store(base, synthetic.SyntheticConfig(episodes_per_task=8, dim=6, min_task_len=10,
+                                                          max_task_len=14))
+    stages = {s.name: s for s in P.stages(tmp_path / "cache", products)}
+    for arm, wall in (("exhaustive", 60.0), ("halving", 20.0)):  # SAFE-MLP only, 9 epochs: a small stand-in
+        stage = stages[f"search:pi0:{arm}"]
+        evaluate.main(["--store", str(base), "--search", arm, "--models", "mlp", "--epochs", "9",
+                       "--out", str(stage.products[0]), "--search-dir", str(tmp_path / "cache" / arm)])
+        run = {"wall_s": wall, "rc": 0, "load_1m": {"start": 1.0, "mean": 1.5, "max": 2.0, "end": 1.0}, "cpus": 2}
+        P.record_path(products, stage).parent.mkdir(parents=True, exist_ok=True)
+        P.record_path(products, stage).write_text(json.dumps({"runs": [run], "products": {}}))
+    res = chain.main(chain.Args(products=products, out=tmp_path / "out"))
+    assert set(res["arms"]) == {"exhaustive", "halving"} and not res["projected"]  # no LSTM stage has run
+    mlp = res["arms"]["exhaustive"]["models"]["mlp"], res["arms"]["halving"]["models"]["mlp"]
+    assert mlp[0]["config_epochs"] == 9 * 9 > mlp[1]["config_epochs"] == 9 + 3 * 2 + 6  # 3 lr x 3 λ
+    assert 1 <= res["compare"]["mlp"]["rank_of_halving_choice"] <= 9 and res["compare"]["mlp"]["speedup_wall"] == 3.0
+    md = (tmp_path / "out" / "search_halving_organism_pi0.md").read_text()
+    assert "| search:pi0:halving | mlp | 0.3 min | 1.5 / 2.0 | 1 |" in md and "mlp: halving's choice ranks" in md

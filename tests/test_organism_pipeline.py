@@ -99,6 +99,22 @@ def test_a_failed_command_is_one_error_and_leaves_the_stage_not_done(tmp_path):
     assert "as bad measured" not in table and "next: bad (not measured yet; 0 min run so far" in table
 
 
+def test_a_started_rollout_stage_counts_its_stored_episodes(tmp_path):
+    products = tmp_path / "organisms"
+    out = products / "stores" / "k" / "suite"
+    stage = P.Stage("rollouts:k:suite", (("merge", str(tmp_path / "absent"), "--out", str(out)),), inputs=(),
+                    products=(out,), episodes=5)
+    assert stage.episodes_stored() == 0
+    _tiny_store(out)  # a stopped run left 2 finished episodes
+    P.record_path(products, stage).parent.mkdir(parents=True)
+    P.record_path(products, stage).write_text(json.dumps({"stage": stage.name, "runs": []}))
+    assert "| rollouts:k:suite | started (2 of 5 episodes) |" in P.status_markdown([P.state_of(stage, products)])
+    # the real chain's rollout stages know their size: tasks x episodes of each suite
+    chain = {s.name: s for s in P.stages(tmp_path / "cache", products)}
+    assert chain["rollouts:pi0:libero_object"].episodes == 200
+    assert chain["rollouts:pi0:libero_object_swap"].episodes == 40 and chain["evaluate:pi0"].episodes == 0
+
+
 def test_one_stage_runs_at_a_time(tmp_path):
     import subprocess
     import sys
@@ -140,6 +156,8 @@ def test_every_command_of_the_real_chain_parses(tmp_path):
     # every BC stage runs while the demos are in the cache; rollouts need only the committed checkpoints
     assert names[:5] == ["demos", "bc:pi0", "bc:pi05", "bc:pi0_fast", "rollouts:pi0:libero_object"]
     assert {f"bc:{k}" for k in P.KINDS} | {f"evaluate:{k}" for k in P.KINDS} <= set(names)
+    # the paper's search runs on the base store as soon as it is complete, each arm its own evaluate
+    assert names[5:9] == [f"search:pi0:{arm}" for arm in P.SEARCH_ARMS]
     for stage in chain:
         for argv in stage.commands:
             config, args = _config_of(argv)
@@ -152,6 +170,16 @@ def test_every_command_of_the_real_chain_parses(tmp_path):
                 kind = stage.name.split(":")[1]
                 assert set(P.SEARCHED[kind]) <= {*parsed.features, *store.derived_features(parsed.features)}
                 assert len(parsed.features) < len(P.SEARCHED[kind]) or kind == "pi0_fast"
+            if stage.name.startswith("search:"):
+                arm = stage.name.split(":")[2]
+                assert parsed.store == tmp_path / "organisms" / "stores" / "pi0" / "libero_object"
+                assert parsed.protocol.search == arm.rsplit("_", 1)[-1] and parsed.search_dir.is_relative_to(
+                    tmp_path / "cache")
+                if arm.startswith("lstm_one_feature"):  # one aggregation under the preset's own grid
+                    assert parsed.protocol.preset is None and parsed.protocol.models == ("lstm",)
+                    assert len(parsed.protocol.grid.lrs) * len(parsed.protocol.grid.l2s) == 15
+                else:
+                    assert parsed.protocol.preset == "pi0-libero"
     fast = next(s for s in chain if s.name == "bc:pi0_fast")
     train = tyro.cli(_config_of(fast.commands[0])[0], args=list(fast.commands[0][2:]))
     assert train.model.kind == "pi0_fast" and train.model.action_dim == 7

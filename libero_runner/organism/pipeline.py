@@ -29,15 +29,17 @@ import sys
 import threading
 import time
 
+from libero_runner.sim.suites import parse_range
 from openpi_hooks.models import kinds
 from safe_jax.evaluation import presets
-from safe_jax.rollouts import store
+from safe_jax.rollouts import reading, store
 from safe_jax.shared import atomic, output_lock
 from safe_jax.shared.errors import ConfigError, OutputBusyError, SafeJaxError
 
 KINDS = kinds.STOCK_NAMES  # one organism per stock model kind
 SEEN, UNSEEN = "0-6", "7-9"
-# The base suite and the LIBERO-PRO variants the v2 organism was measured on: (suite, tasks, episodes).
+# The base suite and the LIBERO-PRO variants the v2 organism was measured on: (suite, tasks, episodes), of a
+# LIBERO suite's 10 tasks and 50 fixed initial states per task.
 SUITES = (("libero_object", "0-9", "20-39"), ("libero_object_swap", "0-9", "0-3"),
           ("libero_object_temp_x0.3", "0-9", "0-3"), ("libero_object_lan", "0-9", "0-3"),
           ("libero_object_with_mug", "0-9", "0-3"))
@@ -82,6 +84,15 @@ class Stage:
     """what it makes in the cache (read by later stages, not committed)"""
     products: tuple[Path, ...] = ()
     """what it makes under --products (committed)"""
+    episodes: int = 0
+    """the episodes a rollout stage's store (its first product) holds when it is done; 0 for other stages"""
+
+    def episodes_stored(self) -> int | None:
+        """The finished episodes in a rollout stage's store so far (None for other stages)."""
+        if not self.episodes:
+            return None
+        root = self.products[0]
+        return len(reading.read_manifest(root)) if (root / "manifest.jsonl").is_file() else 0
 
     @property
     def estimate_min(self) -> float | None:
@@ -89,6 +100,18 @@ class Stage:
         parts = self.name.split(":")
         return ESTIMATE_MIN.get(f"{parts[0]}:{parts[-1]}", ESTIMATE_MIN.get(parts[0]))
 
+
+# The paper's search over a kind's base store (the kinds with a preset): each arm one `evaluate` of the same
+# rollouts, which benchmarks.search_halving compares. The whole preset exhaustively for SAFE-MLP (the paper's
+# protocol) and by successive halving for both detectors; for SAFE-LSTM, whose exhaustive preset search is
+# hours here, both searches on one aggregation (the preset's grid, 15 configurations).
+SEARCH_PRESET = {"pi0": "pi0-libero"}
+SEARCH_ARMS = {
+    "halving": ("--search", "halving", "--models", "mlp", "lstm"),
+    "exhaustive": ("--search", "exhaustive", "--models", "mlp"),
+    "lstm_one_feature_halving": ("--search", "halving", "--models", "lstm"),
+    "lstm_one_feature_exhaustive": ("--search", "exhaustive", "--models", "lstm"),
+}
 
 # The feature each model's detectors are evaluated on: the paper's best aggregation for it.
 DETECTOR_FEATURE = {"pi0": "pi0/pre_velocity:hori=first,diff=last", "pi05": "pi05/pre_velocity:hori=first,diff=last",
@@ -98,7 +121,8 @@ DETECTOR_FEATURE = {"pi0": "pi0/pre_velocity:hori=first,diff=last", "pi05": "pi0
 def stages(cache: Path, products: Path) -> list[Stage]:
     """The v3 chain: demos -> bc:KIND (every kind, while the demos are in this machine's cache) ->
     rollouts:KIND:SUITE (from the committed compact checkpoint, on any machine, into the committed store
-    ``stores/KIND/SUITE``) -> evaluate:KIND."""
+    ``stores/KIND/SUITE``; the base suite's followed by its search:KIND:ARM stages where the kind has a
+    preset) -> evaluate:KIND."""
     demos = cache / "demos"
     logs = products / "logs"
     out = [Stage("demos", (
@@ -122,12 +146,33 @@ def stages(cache: Path, products: Path) -> list[Stage]:
                  "--suite", suite, "--tasks", tasks, "--episodes", episodes, "--num-samples", str(NUM_SAMPLES),
                  *ROLLOUT_ARGS[kind], "--quiet", "--features", *FEATURES[kind],
                  "--log", str(logs / f"rollouts_{kind}_{suite}.log")),),
-                inputs=(compact,), products=(out_store, logs / f"rollouts_{kind}_{suite}.log")))
+                inputs=(compact,), products=(out_store, logs / f"rollouts_{kind}_{suite}.log"),
+                episodes=len(parse_range(tasks, 10, "task")) * len(parse_range(episodes, 50, "episode"))))
         base, *shifted = suites
+        if kind in SEARCH_PRESET:  # right after the base store: the search reads nothing else
+            at = next(i for i, s in enumerate(out) if s.products[:1] == (base,)) + 1
+            out[at:at] = search_stages(kind, base, cache, products)
         out.append(Stage(f"evaluate:{kind}", (
             ("evaluate", "--store", str(base), "--feature", DETECTOR_FEATURE[kind], "--methods", "all",
              "--shift-stores", *map(str, shifted), "--out", str(products / "eval" / kind)),),
             inputs=tuple(suites), products=(products / "eval" / kind,)))
+    return out
+
+
+def search_stages(kind: str, base: Path, cache: Path, products: Path) -> list[Stage]:
+    """search:KIND:ARM, one per :data:`SEARCH_ARMS`: the paper's search over ``base``. The search units (the
+    resumable part) are kept in the cache, the reports under ``PRODUCTS/search/KIND/ARM``."""
+    preset = presets.get(SEARCH_PRESET[kind])
+    out = []
+    for arm, options in SEARCH_ARMS.items():
+        space = ("--preset", preset.name)
+        if arm.startswith("lstm_one_feature"):
+            space = ("--feature", DETECTOR_FEATURE[kind], "--lrs", *map(str, preset.lstm.lrs),
+                     "--l2s", *map(str, preset.lstm.l2s))
+        report = products / "search" / kind / arm
+        out.append(Stage(f"search:{kind}:{arm}", (
+            ("evaluate", "--store", str(base), *space, *options, "--search-dir", str(cache / "search" / kind / arm),
+             "--out", str(report)),), inputs=(base,), products=(report,)))
     return out
 
 
@@ -287,7 +332,10 @@ def status_markdown(states: Sequence[StageState]) -> str:
         load = (f"{sum(x.get('mean', (x['start'] + x['end']) / 2) for x in loads) / len(loads):.2f} / "
                 f"{max(x.get('max', max(x['start'], x['end'])) for x in loads):.2f}") if runs else "–"
         made = ", ".join(str(p) for p in s.stage.products) or "–"
-        lines.append(f"| {s.stage.name} | {s.state} | {wall} | {load} | {made} |")
+        state = s.state
+        if s.state == "started" and (n := s.stage.episodes_stored()) is not None:
+            state += f" ({n} of {s.stage.episodes} episodes)"
+        lines.append(f"| {s.stage.name} | {state} | {wall} | {load} | {made} |")
     nxt = next_pending(states)
     by_name = {s.stage.name: s for s in states}
     if nxt is None:

@@ -63,10 +63,10 @@ def _cp(seen: RolloutBatch, seen_scores: Float[ArrayLike, "n_seen t_seen"], unse
         alphas, seed: int, measure: MeasureOptions) -> tuple[CPMetrics | None, conformal.Bands | None]:
     """Calibrate on eval-seen successes, evaluate on eval-unseen: (rates, bands); (None, None) if too
     few successes."""
-    ok = seen.labels == 0
-    if ok.sum() < 4:
+    if np.sum(seen.labels == 0) < 4:
         return None, None
-    bands = conformal.calibrate(seen_scores[ok], seen.lengths[ok], alphas, seed=seed, length=seen_scores.shape[1])
+    bands = conformal.calibrate_successes(seen, np.arange(seen.num), seen_scores, alphas, seed=seed,
+                                          length=np.shape(seen_scores)[1])
     rates = measure.cp_rates(unseen_scores, unseen.mask, unseen.lengths, unseen.labels, bands.upper, unseen_horizon)
     return CPMetrics.from_arrays(bands.alphas, rates), bands
 

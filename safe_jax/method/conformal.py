@@ -234,14 +234,15 @@ def calibrate(
 
 
 def calibrate_successes(batch: RolloutBatch, rows: Rows, scores: Scores, alphas: AlphaGrid, *, seed: int = 0,
-                        quantile: QuantileRule = "authors") -> Bands:
+                        quantile: QuantileRule = "authors", length: int | None = None) -> Bands:
     """:func:`calibrate` on the successful rollouts among ``batch``'s ``rows`` (``scores``: the detector's
-    scores of ``rows``, in order), the band as long as the batch is padded: a detector calibrated on a
-    split's eval-seen successes (``train``, the protocol, ``calibrate``) or on every success of a store."""
+    scores of ``rows``, in order), the band ``length`` long (default: as long as the batch is padded): a
+    detector calibrated on a split's eval-seen successes (``train``, the protocol, ``calibrate``, a
+    baseline's selected configuration) or on every success of a store."""
     rows = np.asarray(rows)
     ok = np.asarray(batch.labels)[rows] == 0
     return calibrate(np.asarray(scores)[ok], np.asarray(batch.lengths)[rows][ok], alphas, seed=seed,
-                     length=batch.features.shape[1], quantile=quantile)
+                     length=batch.features.shape[1] if length is None else length, quantile=quantile)
 
 
 def extend_band(band: AnyBands, length: int) -> ExtendedBands:
