@@ -143,9 +143,11 @@ def _config_of(argv: tuple[str, ...]):
             return Train, argv[2:]
         return {"demos": cli.Demos, "summary": cli.Summary, "compact": cli.Compact,
                 "rollouts": cli.Rollouts}[argv[1]], argv[2:]
+    from safe_jax.commands.audit import Audit
     from safe_jax.commands.evaluate import Evaluate
+    from safe_jax.commands.train import Train as TrainDetector
 
-    return {"evaluate": Evaluate}[argv[0]], argv[1:]
+    return {"evaluate": Evaluate, "train": TrainDetector, "audit": Audit}[argv[0]], argv[1:]
 
 
 @pytest.mark.openpi
@@ -156,6 +158,11 @@ def test_every_command_of_the_real_chain_parses(tmp_path):
     # every BC stage runs while the demos are in the cache; rollouts need only the committed checkpoints
     assert names[:5] == ["demos", "bc:pi0", "bc:pi05", "bc:pi0_fast", "rollouts:pi0:libero_object"]
     assert {f"bc:{k}" for k in P.KINDS} | {f"evaluate:{k}" for k in P.KINDS} <= set(names)
+    # the drift audits read the detector trained on the base store: every store of the kind, against it
+    for kind in P.KINDS:
+        det, drift = (next(s for s in chain if s.name == f"{what}:{kind}") for what in ("detector", "drift"))
+        assert names.index(f"evaluate:{kind}") < names.index(det.name) < names.index(drift.name)
+        assert det.products[0] in drift.inputs and len(drift.commands) == len(P.SUITES)
     # the paper's search runs on the base store as soon as it is complete, each arm its own evaluate
     assert names[5:9] == [f"search:pi0:{arm}" for arm in P.SEARCH_ARMS]
     for stage in chain:
@@ -170,6 +177,9 @@ def test_every_command_of_the_real_chain_parses(tmp_path):
                 kind = stage.name.split(":")[1]
                 assert set(P.SEARCHED[kind]) <= {*parsed.features, *store.derived_features(parsed.features)}
                 assert len(parsed.features) < len(P.SEARCHED[kind]) or kind == "pi0_fast"
+            if stage.name.startswith("detector:"):  # the paper's best aggregation, SAFE-MLP, a committed product
+                assert parsed.model == "mlp" and parsed.feature == P.DETECTOR_FEATURE[stage.name.split(":")[1]]
+                assert parsed.out in stage.products
             if stage.name.startswith("search:"):
                 arm = stage.name.split(":")[2]
                 assert parsed.store == tmp_path / "organisms" / "stores" / "pi0" / "libero_object"

@@ -122,7 +122,7 @@ def stages(cache: Path, products: Path) -> list[Stage]:
     """The v3 chain: demos -> bc:KIND (every kind, while the demos are in this machine's cache) ->
     rollouts:KIND:SUITE (from the committed compact checkpoint, on any machine, into the committed store
     ``stores/KIND/SUITE``; the base suite's followed by its search:KIND:ARM stages where the kind has a
-    preset) -> evaluate:KIND."""
+    preset) -> evaluate:KIND -> detector:KIND -> drift:KIND."""
     demos = cache / "demos"
     logs = products / "logs"
     out = [Stage("demos", (
@@ -156,7 +156,25 @@ def stages(cache: Path, products: Path) -> list[Stage]:
             ("evaluate", "--store", str(base), "--feature", DETECTOR_FEATURE[kind], "--methods", "all",
              "--shift-stores", *map(str, shifted), "--out", str(products / "eval" / kind)),),
             inputs=tuple(suites), products=(products / "eval" / kind,)))
+        out += drift_stages(kind, suites, products)
     return out
+
+
+def drift_stages(kind: str, suites: Sequence[Path], products: Path) -> list[Stage]:
+    """detector:KIND (SAFE-MLP on the base store, split seed 0: the detector the drift audits and the acting
+    table use, committed) -> drift:KIND (``audit`` of the base store's unseen tasks and of every shifted store
+    against the detector's eval-seen episodes)."""
+    base = suites[0]
+    detector = products / "detectors" / f"{kind}_mlp"
+    audits = [products / "drift" / kind / s.name for s in suites]
+    return [
+        Stage(f"detector:{kind}", (
+            ("train", "--store", str(base), "--feature", DETECTOR_FEATURE[kind], "--model", "mlp", "--out",
+             str(detector), "--overwrite"),), inputs=(base,), products=(detector,)),
+        Stage(f"drift:{kind}", tuple(
+            ("audit", "--detector", str(detector), "--store", str(store), "--out", str(audit))
+            for store, audit in zip(suites, audits, strict=True)), inputs=(detector, *suites), products=tuple(audits)),
+    ]
 
 
 def search_stages(kind: str, base: Path, cache: Path, products: Path) -> list[Stage]:

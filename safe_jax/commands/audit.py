@@ -74,6 +74,10 @@ def _statistic(a: Audit, det, batch: RolloutBatch, rows: np.ndarray, band: np.nd
     return np.asarray(stat, np.float64), first >= 0, sub.labels.astype(bool), sub
 
 
+def _rate(x: float | None) -> str:
+    return "–" if x is None else f"{x:.3f}"
+
+
 def run(a: Audit) -> dict:
     check_report_dir(a.out)
     det = checkpoint.load_detector(a.detector)
@@ -137,7 +141,7 @@ def run(a: Audit) -> dict:
     _plot(a.out / "audit.png", log_m, log_sr, failed[order], a.deltas, title=f"{a.store}")
     print(f"audit: {len(z)} episodes against {len(ref_z)} reference ones; martingale first alarm "
           f"{first_alarm}; alarmed orderings {dict(zip(map(str, rates.deltas), rates.share, strict=True))}; "
-          f"success rate {sr.estimate:.3f} [{sr.low:.3f}, {sr.high:.3f}] (true {out['success_rate']['true']})"
+          f"success rate {sr.estimate:.3f} [{sr.low:.3f}, {sr.high:.3f}] (true {_rate(out['success_rate']['true'])})"
           + (f" ({sr.undefined})" if sr.undefined else "")
           + f"; wrote {a.out}/audit.json, audit.png and {drift_files.REFERENCE_NAME} (serve --drift-reference)")
     return out
