@@ -76,3 +76,29 @@ def test_the_reference_a_server_watches_against_is_the_audits_own(planted, tmp_p
     served = monitor.load_monitor(planted / "det")
     assert ref.detector.mismatch(drift_files.DetectorIdentity.of(served)) is None
     assert ref.detector.content_sha256 == served.content_sha256 != ""
+
+
+def test_fresh_episodes_of_the_calibrated_tasks_are_an_in_distribution_stream(tmp_path, capsys):
+    from safe_jax.method import checkpoint
+
+    # one deployment, drawn twice: episodes 0-19 of every task train and calibrate, 20-39 come later
+    home, fresh = S.RolloutWriter(tmp_path / "home"), S.RolloutWriter(tmp_path / "fresh")
+    for meta, arrays in synthetic.generate(synthetic.SyntheticConfig(episodes_per_task=40, dim=8, min_task_len=8,
+                                                                     max_task_len=12, signal=2.0)):
+        (home if meta["episode_index"] < 20 else fresh).write_episode(meta, arrays)
+    det = tmp_path / "det"
+    assert cli.entry(["train", "--store", str(tmp_path / "home"), "--out", str(det), *FAST]) == 0
+    seen = set(checkpoint.load_detector(det).meta["split"]["seen_tasks"])
+    out = tmp_path / "e"
+    assert cli.entry(["audit", "--detector", str(det), "--store", str(tmp_path / "fresh"), "--out", str(out),
+                      "--orderings", "200", "--tasks", "seen"]) == 0
+    res = json.loads((out / "audit.json").read_text())
+    fresh_tasks = [r["task_id"] for r in S.read_manifest(tmp_path / "fresh")]
+    assert res["stream"]["tasks"] == "seen" and res["stream"]["episodes"] == sum(t in seen for t in fresh_tasks)
+    assert 0 < res["stream"]["episodes"] < len(fresh_tasks)  # exactly the calibrated tasks' later episodes
+    assert res["orderings"]["share_alarmed"][1] <= 0.15  # exchangeable with the reference: δ = 0.05 holds
+    # on the detector's own store the seen tasks' episodes trained and calibrated it: refused in one line
+    rc = cli.entry(["audit", "--detector", str(det), "--store", str(tmp_path / "home"), "--out", str(tmp_path / "f"),
+                    "--tasks", "seen"])
+    err = capsys.readouterr().err
+    assert rc != 0 and "--tasks seen" in err and "its seen tasks' episodes trained" in err and "Traceback" not in err

@@ -162,7 +162,10 @@ def test_every_command_of_the_real_chain_parses(tmp_path):
     for kind in P.KINDS:
         det, drift = (next(s for s in chain if s.name == f"{what}:{kind}") for what in ("detector", "drift"))
         assert names.index(f"evaluate:{kind}") < names.index(det.name) < names.index(drift.name)
-        assert det.products[0] in drift.inputs and len(drift.commands) == len(P.SUITES)
+        assert det.products[0] in drift.inputs and len(drift.commands) == len(P.SUITES) + 2
+        fresh = next(s for s in chain if s.name == f"rollouts:{kind}:libero_object_fresh")
+        assert fresh.episodes == 100 and fresh.products[0] in drift.inputs
+        assert [a[a.index("--tasks") + 1] for a in drift.commands if "--tasks" in a] == ["seen", "unseen"]
     # the paper's search runs on the base store as soon as it is complete, each arm its own evaluate
     assert names[5:9] == [f"search:pi0:{arm}" for arm in P.SEARCH_ARMS]
     for stage in chain:
@@ -170,11 +173,15 @@ def test_every_command_of_the_real_chain_parses(tmp_path):
             config, args = _config_of(argv)
             parsed = tyro.cli(config, args=list(args))
             if argv[:2] == ("organism", "rollouts"):
-                assert parsed.num_samples == P.NUM_SAMPLES and parsed.features
-                assert parsed.sample_temperature == (0.5 if "pi0_fast" in stage.name else 1.0)
-                # the store is a committed product, written as it grows, compact, and holds every searched feature
-                assert parsed.half_precision and parsed.out in stage.products
                 kind = stage.name.split(":")[1]
+                assert parsed.sample_temperature == (0.5 if "pi0_fast" in stage.name else 1.0)
+                # the store is a committed product, written as it grows, compact
+                assert parsed.half_precision and parsed.out in stage.products
+                if stage.name.endswith("_fresh"):  # the drift stream: the detector's feature, no K samples
+                    assert parsed.features == (P.DETECTOR_FEATURE[kind],) and parsed.num_samples == 0
+                    continue
+                # ... and holds K samples and every searched feature
+                assert parsed.num_samples == P.NUM_SAMPLES and parsed.features
                 assert set(P.SEARCHED[kind]) <= {*parsed.features, *store.derived_features(parsed.features)}
                 assert len(parsed.features) < len(P.SEARCHED[kind]) or kind == "pi0_fast"
             if stage.name.startswith("detector:"):  # the paper's best aggregation, SAFE-MLP, a committed product

@@ -160,20 +160,38 @@ def stages(cache: Path, products: Path) -> list[Stage]:
     return out
 
 
+# The base suite again at initial states no other store holds: the same deployment drawn later, whose episodes
+# of the detector's seen tasks are the in-distribution stream (its calibration episodes are the reference).
+FRESH = ("libero_object", "0-9", "40-49")
+
+
 def drift_stages(kind: str, suites: Sequence[Path], products: Path) -> list[Stage]:
     """detector:KIND (SAFE-MLP on the base store, split seed 0: the detector the drift audits and the acting
-    table use, committed) -> drift:KIND (``audit`` of the base store's unseen tasks and of every shifted store
-    against the detector's eval-seen episodes)."""
+    table use, committed) -> rollouts:KIND:libero_object_fresh (the detector's feature only) -> drift:KIND
+    (``audit`` against the detector's eval-seen episodes: the fresh store's seen tasks, its unseen tasks, the
+    base store's unseen tasks and every shifted store)."""
     base = suites[0]
     detector = products / "detectors" / f"{kind}_mlp"
-    audits = [products / "drift" / kind / s.name for s in suites]
+    suite, tasks, episodes = FRESH
+    fresh = products / "stores" / kind / f"{suite}_fresh"
+    log = products / "logs" / f"rollouts_{kind}_{fresh.name}.log"
+    streams = [(fresh, "seen"), (fresh, "unseen"), *((s, None) for s in suites)]
+    audits = [products / "drift" / kind / (f"{store.name}_{which}" if which else store.name)
+              for store, which in streams]
     return [
         Stage(f"detector:{kind}", (
             ("train", "--store", str(base), "--feature", DETECTOR_FEATURE[kind], "--model", "mlp", "--out",
              str(detector), "--overwrite"),), inputs=(base,), products=(detector,)),
+        Stage(f"rollouts:{kind}:{fresh.name}", (
+            ("organism", "rollouts", "--policy", str(products / kind), "--out", str(fresh), "--half-precision",
+             "--suite", suite, "--tasks", tasks, "--episodes", episodes, *ROLLOUT_ARGS[kind], "--quiet",
+             "--features", DETECTOR_FEATURE[kind], "--log", str(log)),),
+            inputs=(products / kind,), products=(fresh, log),
+            episodes=len(parse_range(tasks, 10, "task")) * len(parse_range(episodes, 50, "episode"))),
         Stage(f"drift:{kind}", tuple(
-            ("audit", "--detector", str(detector), "--store", str(store), "--out", str(audit))
-            for store, audit in zip(suites, audits, strict=True)), inputs=(detector, *suites), products=tuple(audits)),
+            ("audit", "--detector", str(detector), "--store", str(store), *(("--tasks", which) if which else ()),
+             "--out", str(audit)) for (store, which), audit in zip(streams, audits, strict=True)),
+            inputs=(detector, fresh, *suites), products=tuple(audits)),
     ]
 
 

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 import dataclasses
 import json
 from pathlib import Path
+from typing import Literal
 
 import jax
 import numpy as np
@@ -53,6 +54,10 @@ class Audit:
     seed: int = 0
     alpha: float | None = None
     """the band's α for the flags (unset: the detector's)"""
+    tasks: Literal["all", "seen", "unseen"] | None = None
+    """which of the store's episodes are the stream, by the detector's recorded task split: 'seen' (fresh
+    episodes of the tasks it was calibrated on: an in-distribution stream), 'unseen' or 'all' (default: 'unseen'
+    on the detector's own store, whose seen tasks' episodes trained and calibrated it, 'all' elsewhere)"""
 
     def __post_init__(self):
         for d in self.deltas:
@@ -72,6 +77,23 @@ def _statistic(a: Audit, det, batch: RolloutBatch, rows: np.ndarray, band: np.nd
     stat = (drift.episode_margin(s, sub.mask, band) if a.statistic == "margin"
             else np.max(np.where(sub.mask, s, -np.inf), axis=-1))
     return np.asarray(stat, np.float64), first >= 0, sub.labels.astype(bool), sub
+
+
+def _stream_rows(a: Audit, det, batch: RolloutBatch, *, own: bool) -> np.ndarray:
+    """The rows of ``batch`` that form the deployment stream under ``--tasks``."""
+    which = a.tasks or ("unseen" if own else "all")
+    if which == "all":
+        return np.arange(batch.num)
+    if own and which == "seen":
+        raise ConfigError(f"--tasks seen on {a.store}, the detector's own store: its seen tasks' episodes trained "
+                          "and calibrated it; audit fresh episodes of those tasks (another store)")
+    recorded = det.meta.get("split")
+    split = splits.recorded_split(batch.task_ids, recorded) if own else None
+    if (split is None and own) or not recorded or "seen_tasks" not in recorded:
+        raise checkpoint.CheckpointError(f"{a.detector}: no task split recorded (use safe-jax train)")
+    if own:
+        return split.eval_unseen
+    return np.flatnonzero(np.isin(batch.task_ids, recorded[f"{which}_tasks"]))
 
 
 def _rate(x: float | None) -> str:
@@ -99,12 +121,7 @@ def run(a: Audit) -> dict:
             raise checkpoint.CheckpointError(f"{a.detector}: no task split recorded (use safe-jax train)")
         ref_rows = split.eval_seen
     batch = checkpoint.rollouts_for(det, a.store)
-    stream_rows = np.arange(batch.num)
-    if home is not None and Path(a.store).resolve() == Path(home).resolve():  # its own store: the unseen tasks
-        split = splits.recorded_split(batch.task_ids, det.meta.get("split"))
-        if split is None:
-            raise checkpoint.CheckpointError(f"{a.detector}: no task split recorded (use safe-jax train)")
-        stream_rows = split.eval_unseen
+    stream_rows = _stream_rows(a, det, batch, own=home is not None and Path(a.store).resolve() == Path(home).resolve())
     if len(stream_rows) == 0:
         raise StoreError(f"{a.store}: no episodes to audit")
     ref_z, ref_flag, ref_fail, _ = _statistic(a, det, ref_batch, ref_rows, band)
@@ -122,7 +139,8 @@ def run(a: Audit) -> dict:
     out = {
         "detector": str(a.detector), "store": str(a.store), "statistic": a.statistic, "alpha": alpha,
         "reference": {"store": str(a.reference_store or home), "episodes": len(ref_z)},
-        "stream": {"episodes": len(z), "order": "finished_at" if finished else "store order",
+        "stream": {"episodes": len(z), "tasks": a.tasks or "default",
+                   "order": "finished_at" if finished else "store order",
                    "keys": [sub.keys[i] for i in order] if sub.keys else None},
         "martingale": {"log_path": log_m.tolist(), "first_alarm": first_alarm},
         "shiryaev_roberts": {"log_path": log_sr.tolist()},
