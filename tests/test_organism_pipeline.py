@@ -162,9 +162,15 @@ def test_every_command_of_the_real_chain_parses(tmp_path):
     for kind in P.KINDS:
         det, drift = (next(s for s in chain if s.name == f"{what}:{kind}") for what in ("detector", "drift"))
         assert names.index(f"evaluate:{kind}") < names.index(det.name) < names.index(drift.name)
-        assert det.products[0] in drift.inputs and len(drift.commands) == len(P.SUITES) + 2
-        fresh = next(s for s in chain if s.name == f"rollouts:{kind}:libero_object_fresh")
-        assert fresh.episodes == 100 and fresh.products[0] in drift.inputs
+        assert det.products[0] in drift.inputs and len(drift.commands) == len(P.SUITES) + 3
+        fresh, broken = (next(s for s in chain if s.name == f"rollouts:{kind}:libero_object_{x}")
+                         for x in ("fresh", "broken_norm_stats"))
+        assert fresh.episodes == 100 and broken.episodes == 50 and {fresh.products[0], broken.products[0]} <= set(
+            drift.inputs)
+        # the broken deployment's norm stats are committed beside the chain's products
+        stats = tmp_path / "organisms" / P.BROKEN_NORM_STATS.format(kind=kind)
+        committed = Path(__file__).resolve().parents[1] / "organisms" / P.BROKEN_NORM_STATS.format(kind=kind)
+        assert stats in broken.inputs and (committed / "norm_stats.json").is_file()
         assert [a[a.index("--tasks") + 1] for a in drift.commands if "--tasks" in a] == ["seen", "unseen"]
     # the paper's search runs on the base store as soon as it is complete, each arm its own evaluate
     assert names[5:9] == [f"search:pi0:{arm}" for arm in P.SEARCH_ARMS]
@@ -177,8 +183,9 @@ def test_every_command_of_the_real_chain_parses(tmp_path):
                 assert parsed.sample_temperature == (0.5 if "pi0_fast" in stage.name else 1.0)
                 # the store is a committed product, written as it grows, compact
                 assert parsed.half_precision and parsed.out in stage.products
-                if stage.name.endswith("_fresh"):  # the drift stream: the detector's feature, no K samples
+                if stage.name.endswith(("_fresh", "_broken_norm_stats")):  # drift streams: no K samples
                     assert parsed.features == (P.DETECTOR_FEATURE[kind],) and parsed.num_samples == 0
+                    assert (parsed.norm_stats is not None) == stage.name.endswith("_broken_norm_stats")
                     continue
                 # ... and holds K samples and every searched feature
                 assert parsed.num_samples == P.NUM_SAMPLES and parsed.features

@@ -261,3 +261,33 @@ def test_trained_organism_runs_in_libero_and_its_rollouts_load(trained, tmp_path
     (feature,) = available_features(tmp_path / "roll")
     batch = load_rollouts(tmp_path / "roll", feature)
     assert batch.features.shape == (1, 2, 64) and np.isfinite(batch.features).all()
+
+
+@pytest.mark.slow  # a sampler compile per policy
+def test_other_norm_stats_replace_the_checkpoints_own_and_bad_ones_are_refused(trained, tmp_path):
+    import shutil
+
+    from openpi_hooks.small_models import tiny
+
+    full_dir, _ = trained
+    own = next((full_dir / "assets").glob("*/norm_stats.json")).parent
+    same, broken = tmp_path / "same", tmp_path / "broken"
+    shutil.copytree(own, same)
+    shutil.copytree(own, broken)
+    stats = json.loads((own / "norm_stats.json").read_text())
+    state = stats["norm_stats"]["state"]  # the state normalised 2 std off: a broken deployment's inputs
+    state["mean"] = [m + 2 * s for m, s in zip(state["mean"], state["std"], strict=True)]
+    (broken / "norm_stats.json").write_text(json.dumps(stats))
+    example = tiny.libero_example(prompt=INSTRUCTIONS[0])
+    with tiny.persistent_cache_disabled():
+        plain = C.load_policy(full_dir, seed=3).infer(example)["actions"]
+        policy = C.load_policy(full_dir, seed=3, norm_stats=same)
+        np.testing.assert_array_equal(policy.infer(example)["actions"], plain)  # the same stats: the same actions
+        assert policy.metadata["organism_norm_stats"] == str(same.resolve())
+        assert not np.allclose(C.load_policy(full_dir, seed=3, norm_stats=broken).infer(example)["actions"], plain)
+    with pytest.raises(C.OrganismCheckpointError, match="no norm_stats.json there"):
+        C.load_policy(full_dir, norm_stats=tmp_path)
+    state["mean"] = state["mean"][:3]
+    (broken / "norm_stats.json").write_text(json.dumps(stats))
+    with pytest.raises(C.OrganismCheckpointError, match="'state' statistics do not match"):
+        C.load_policy(full_dir, norm_stats=broken)

@@ -116,6 +116,9 @@ class Rollouts:
     detector: Path | None = None
     """a SAFE checkpoint (`safe-jax train`) to run live inside the policy's jitted step: every
     reply then carries its score, threshold and flag, which the store keeps as monitor/*"""
+    norm_stats: Path | None = None
+    """a directory holding openpi's norm_stats.json to normalise with instead of the checkpoint's own (a wrong
+    one makes the deliberately broken deployment the drift alarm is measured on)"""
     seed: int = 7
     video: bool = False
     half_precision: bool = False
@@ -295,7 +298,7 @@ def run_rollouts(args: Rollouts) -> int:
     try:
         policy = _policy.load_feature_policy(args.policy, features=args.features, seed=args.policy_seed,
                                              detector=args.detector, num_samples=args.num_samples,
-                                             sample_temperature=args.sample_temperature)
+                                             sample_temperature=args.sample_temperature, norm_stats=args.norm_stats)
     except SafeJaxError:  # OrganismCheckpointError (a bad --policy), CheckpointError (a bad --detector)
         raise
     except ValueError as e:  # openpi_hooks.models.features: a --features name the model cannot emit

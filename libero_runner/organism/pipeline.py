@@ -163,36 +163,49 @@ def stages(cache: Path, products: Path) -> list[Stage]:
 # The base suite again at initial states no other store holds: the same deployment drawn later, whose episodes
 # of the detector's seen tasks are the in-distribution stream (its calibration episodes are the reference).
 FRESH = ("libero_object", "0-9", "40-49")
+# A deliberately broken deployment: the same policy with its state normalised 2 std off (BROKEN_NORM_STATS,
+# committed; docs/organism.md says how it was made), 50 episodes of the base suite.
+BROKEN = ("libero_object", "0-9", "40-44")
+BROKEN_NORM_STATS = "broken/{kind}_state_off_2std"
 
 
 def drift_stages(kind: str, suites: Sequence[Path], products: Path) -> list[Stage]:
     """detector:KIND (SAFE-MLP on the base store, split seed 0: the detector the drift audits and the acting
-    table use, committed) -> rollouts:KIND:libero_object_fresh (the detector's feature only) -> drift:KIND
-    (``audit`` against the detector's eval-seen episodes: the fresh store's seen tasks, its unseen tasks, the
-    base store's unseen tasks and every shifted store)."""
+    table use, committed) -> rollouts:KIND:libero_object_fresh and rollouts:KIND:libero_object_broken_norm_stats
+    (the detector's feature only) -> drift:KIND (``audit`` against the detector's eval-seen episodes: the fresh
+    store's seen tasks, its unseen tasks, the broken deployment, the base store's unseen tasks and every shifted
+    store)."""
     base = suites[0]
     detector = products / "detectors" / f"{kind}_mlp"
-    suite, tasks, episodes = FRESH
-    fresh = products / "stores" / kind / f"{suite}_fresh"
-    log = products / "logs" / f"rollouts_{kind}_{fresh.name}.log"
-    streams = [(fresh, "seen"), (fresh, "unseen"), *((s, None) for s in suites)]
+    fresh = products / "stores" / kind / f"{FRESH[0]}_fresh"
+    broken = products / "stores" / kind / f"{BROKEN[0]}_broken_norm_stats"
+    norm_stats = products / BROKEN_NORM_STATS.format(kind=kind)
+    streams = [(fresh, "seen"), (fresh, "unseen"), (broken, None), *((s, None) for s in suites)]
     audits = [products / "drift" / kind / (f"{store.name}_{which}" if which else store.name)
               for store, which in streams]
     return [
         Stage(f"detector:{kind}", (
             ("train", "--store", str(base), "--feature", DETECTOR_FEATURE[kind], "--model", "mlp", "--out",
              str(detector), "--overwrite"),), inputs=(base,), products=(detector,)),
-        Stage(f"rollouts:{kind}:{fresh.name}", (
-            ("organism", "rollouts", "--policy", str(products / kind), "--out", str(fresh), "--half-precision",
-             "--suite", suite, "--tasks", tasks, "--episodes", episodes, *ROLLOUT_ARGS[kind], "--quiet",
-             "--features", DETECTOR_FEATURE[kind], "--log", str(log)),),
-            inputs=(products / kind,), products=(fresh, log),
-            episodes=len(parse_range(tasks, 10, "task")) * len(parse_range(episodes, 50, "episode"))),
+        _stream_rollouts(kind, fresh, FRESH, products),
+        _stream_rollouts(kind, broken, BROKEN, products, "--norm-stats", str(norm_stats)),
         Stage(f"drift:{kind}", tuple(
             ("audit", "--detector", str(detector), "--store", str(store), *(("--tasks", which) if which else ()),
              "--out", str(audit)) for (store, which), audit in zip(streams, audits, strict=True)),
-            inputs=(detector, fresh, *suites), products=tuple(audits)),
+            inputs=(detector, fresh, broken, *suites), products=tuple(audits)),
     ]
+
+
+def _stream_rollouts(kind: str, out: Path, where: tuple[str, str, str], products: Path, *extra: str) -> Stage:
+    """rollouts:KIND:NAME of a drift stream: the detector's feature only, no K samples."""
+    suite, tasks, episodes = where
+    log = products / "logs" / f"rollouts_{kind}_{out.name}.log"
+    return Stage(f"rollouts:{kind}:{out.name}", (
+        ("organism", "rollouts", "--policy", str(products / kind), "--out", str(out), "--half-precision",
+         "--suite", suite, "--tasks", tasks, "--episodes", episodes, *ROLLOUT_ARGS[kind], *extra, "--quiet",
+         "--features", DETECTOR_FEATURE[kind], "--log", str(log)),),
+        inputs=(products / kind, *(Path(x) for x in extra[1:])), products=(out, log),
+        episodes=len(parse_range(tasks, 10, "task")) * len(parse_range(episodes, 50, "episode")))
 
 
 def search_stages(kind: str, base: Path, cache: Path, products: Path) -> list[Stage]:

@@ -70,6 +70,9 @@ class Organism:
     """seed of the policy's sampling noise"""
     step: tyro.conf.Suppress[int | None] = None
     """a full checkpoint's step (None: its latest); not on the command line"""
+    norm_stats: Path | None = None
+    """a directory holding openpi's norm_stats.json to normalise with instead of the checkpoint's own (a wrong
+    one reproduces a deployment whose normalisation is broken)"""
 
 
 PolicySource = Checkpoint | Default | Tiny | Organism
@@ -176,7 +179,8 @@ def base_policy(options: PolicyOptions):
         from openpi_hooks.small_models import organism_checkpoint
 
         return organism_checkpoint.load_policy(options.policy.dir, step=options.policy.step, seed=options.policy.seed,
-                                               default_prompt=options.default_prompt)
+                                               default_prompt=options.default_prompt,
+                                               norm_stats=options.policy.norm_stats)
     from openpi.policies import policy_config
     from openpi.shared import download
     from openpi.training import config as openpi_config

@@ -199,22 +199,44 @@ def write_compact(ckpt_dir: Path, out: Path, *, step: int | None = None, overwri
 
 
 def load_policy(ckpt_dir: Path, *, step: int | None = None, seed: int = 0, num_flow_steps: int = 10,
-                default_prompt: str | None = None):
+                default_prompt: str | None = None, norm_stats: Path | None = None):
     """openpi ``Policy`` over the organism in ``ckpt_dir`` (compact or full), with the transforms it was
-    trained with; ``num_flow_steps`` applies to π0 / π0.5 (π0-FAST decodes its model's default tokens)."""
+    trained with; ``num_flow_steps`` applies to π0 / π0.5 (π0-FAST decodes its model's default tokens).
+    ``norm_stats``: a directory holding openpi's ``norm_stats.json`` to normalise with instead of the
+    checkpoint's own (a wrong one reproduces a deployment with a broken normalisation)."""
     from openpi_hooks.models import openpi_policy
 
     o = load(ckpt_dir, step)
     spec = o.spec
+    stats = o.norm_stats if norm_stats is None else _override_norm_stats(Path(norm_stats), o.norm_stats)
+    metadata = {"organism": str(Path(ckpt_dir).resolve()), "organism_step": o.step, "organism_kind": spec.kind}
+    if norm_stats is not None:
+        metadata["organism_norm_stats"] = str(Path(norm_stats).resolve())
     return openpi_policy.make(
         o.model(),
         transforms=[*_default_prompt(default_prompt),
-                    *_model_lib.input_transforms(spec, o.norm_stats, o.tokenizer_path, codec=o.codec)],
-        output_transforms=_model_lib.output_transforms(spec, o.norm_stats, o.tokenizer_path, codec=o.codec),
+                    *_model_lib.input_transforms(spec, stats, o.tokenizer_path, codec=o.codec)],
+        output_transforms=_model_lib.output_transforms(spec, stats, o.tokenizer_path, codec=o.codec),
         sample_kwargs={"num_steps": num_flow_steps} if not spec.fast else {},
-        metadata={"organism": str(Path(ckpt_dir).resolve()), "organism_step": o.step, "organism_kind": spec.kind},
+        metadata=metadata,
         seed=seed,
     )
+
+
+def _override_norm_stats(directory: Path, own: dict) -> dict:
+    """The norm stats in ``directory``, refused in one line unless they cover the checkpoint's keys and shapes."""
+    if not (directory / "norm_stats.json").is_file():
+        raise OrganismCheckpointError(f"--norm-stats {directory}: no norm_stats.json there (openpi's format)")
+    try:
+        stats = _model_lib.load_norm_stats(directory)
+    except (ValueError, KeyError, TypeError) as e:
+        raise OrganismCheckpointError(
+            f"--norm-stats {directory}/norm_stats.json is not openpi's format ({e})") from None
+    for key, st in own.items():
+        if key not in stats or np.shape(stats[key].mean) != np.shape(st.mean):
+            raise OrganismCheckpointError(f"--norm-stats {directory}: its '{key}' statistics do not match the "
+                                          f"checkpoint's (shape {np.shape(st.mean)})")
+    return stats
 
 
 def _default_prompt(prompt: str | None) -> list:
