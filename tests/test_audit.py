@@ -42,6 +42,7 @@ def test_a_deployment_turned_to_failures_alarms_and_its_success_rate_is_estimate
     res = _audit(planted, planted / "failing", tmp_path / "a")
     n = res["stream"]["episodes"]
     assert n == len(S.read_manifest(planted / "failing")) and len(res["martingale"]["log_path"]) == n
+    assert len(res["stream"]["statistic"]) == len(res["stream"]["flagged"]) == n and all(res["stream"]["failed"])
     assert res["martingale"]["first_alarm"]["0.05"] is not None
     assert res["orderings"]["share_alarmed"][1] > 0.9  # δ = 0.05, over 200 orderings
     sr = res["success_rate"]

@@ -132,3 +132,38 @@ def test_search_halving_chain_compares_the_chains_search_reports(tmp_path):
     assert 1 <= res["compare"]["mlp"]["rank_of_halving_choice"] <= 9 and res["compare"]["mlp"]["speedup_wall"] == 3.0
     md = (tmp_path / "out" / "search_halving_organism_pi0.md").read_text()
     assert "| search:pi0:halving | mlp | 0.3 min | 1.5 / 2.0 | 1 |" in md and "mlp: halving's choice ranks" in md
+
+
+def test_drift_evidence_tables_the_chains_audits_beside_the_windowed_test(tmp_path):
+    from benchmarks import drift_evidence
+    from safe_jax.commands import main as cli
+    from safe_jax.rollouts import store as S
+    from safe_jax.rollouts import synthetic
+
+    # one deployment drawn twice (episodes 0-19 train and calibrate, 20-39 come later), and its failures alone
+    home, fresh, failing = (S.RolloutWriter(tmp_path / n) for n in ("home", "fresh", "failing"))
+    for meta, arrays in synthetic.generate(synthetic.SyntheticConfig(episodes_per_task=40, dim=8, min_task_len=8,
+                                                                     max_task_len=12, signal=4.0)):
+        (home if meta["episode_index"] < 20 else fresh).write_episode(meta, arrays)
+        if meta["episode_index"] >= 20 and not meta["success"]:
+            failing.write_episode(meta, arrays)
+    det, drift = tmp_path / "det", tmp_path / "organisms" / "drift" / "pi0"
+    assert cli.entry(["train", "--store", str(tmp_path / "home"), "--out", str(det), "--epochs", "40",
+                      "--lrs", "1e-3", "--l2s", "1e-2"]) == 0
+    for name, store, extra in ((drift_evidence.IN_DISTRIBUTION, "fresh", ["--tasks", "seen"]),
+                               ("failing", "failing", [])):
+        assert cli.entry(["audit", "--detector", str(det), "--store", str(tmp_path / store), "--out",
+                          str(drift / name), "--orderings", "200", *extra]) == 0
+    res = drift_evidence.main(drift_evidence.Args(products=tmp_path / "organisms", out=tmp_path / "out", streams=300))
+    ok, bad = res["streams"][drift_evidence.IN_DISTRIBUTION], res["streams"]["failing"]
+    assert ok["orderings"] == bad["orderings"] == 200
+    for m in ok["martingale"]:  # in distribution: at most δ within its interval
+        assert m["ci95"][0] <= m["delta"] and m["ci95"][0] <= m["share"] <= m["ci95"][1]
+    # a stream of failures alone alarms more often, under both tests, and is estimated to succeed less
+    assert bad["martingale"][1]["share"] > ok["martingale"][1]["share"] and bad["martingale"][1]["delay"][0] >= 1
+    assert bad["windowed"]["share"] > ok["windowed"]["share"] and bad["flag_rate"] > ok["flag_rate"]
+    assert bad["success_rate"]["true"] == 0.0 and bad["success_rate"]["estimate"] < ok["success_rate"]["estimate"]
+    growth = [g["share"] for g in res["growth"]]
+    assert growth[-1] > growth[0] and growth[-1] >= 0.2  # the naive test's false alarms grow with the stream
+    md = (tmp_path / "out" / "drift_organism_pi0.md").read_text()
+    assert f"| {drift_evidence.IN_DISTRIBUTION} |" in md and "| 1000 |" in md

@@ -141,10 +141,14 @@ def run(a: Audit) -> dict:
         "reference": {"store": str(a.reference_store or home), "episodes": len(ref_z)},
         "stream": {"episodes": len(z), "tasks": a.tasks or "default",
                    "order": "finished_at" if finished else "store order",
-                   "keys": [sub.keys[i] for i in order] if sub.keys else None},
+                   "keys": [sub.keys[i] for i in order] if sub.keys else None,
+                   # per episode in that order: what the evidence tables recompute from (drift_evidence)
+                   "statistic": z[order].tolist(), "flagged": flagged[order].tolist(),
+                   "failed": failed[order].tolist()},
         "martingale": {"log_path": log_m.tolist(), "first_alarm": first_alarm},
         "shiryaev_roberts": {"log_path": log_sr.tolist()},
-        "orderings": {"n": a.orderings, "deltas": list(rates.deltas), "share_alarmed": list(rates.share),
+        "orderings": {"n": a.orderings, "seed": a.seed, "deltas": list(rates.deltas),
+                      "share_alarmed": list(rates.share),
                       "delay_median_q25_q75": [rates.delay(i) for i in range(len(rates.deltas))]},
         "success_rate": {**dataclasses.asdict(sr), "true": float(1 - failed.mean()) if len(z) else None},
     }

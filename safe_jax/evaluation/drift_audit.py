@@ -44,11 +44,17 @@ def orderings(n: int, k: int, key: jax.Array) -> Int[Array, "k n"]:
     return jax.vmap(lambda kk: jax.random.permutation(kk, n))(jax.random.split(key, k))
 
 
+def seeded_orderings(n: int, k: int, seed: int) -> Int[Array, "k n"]:
+    """The ``k`` orderings :func:`alarm_rates` draws from ``seed``: another test run on the same orderings."""
+    return orderings(n, k, jax.random.split(jax.random.key(seed))[0])
+
+
 def alarm_rates(reference: Float[ArrayLike, " m"], stream: Float[ArrayLike, " n"], *, deltas=(0.01, 0.05),
                 num_orderings: int = 1000, seed: int = 0) -> AlarmRates:
-    """See the module docstring; the orderings and each p-value's tie-breaking draw come from ``seed``."""
-    k_order, k_theta = jax.random.split(jax.random.key(seed))
-    perm = orderings(len(np.asarray(stream)), num_orderings, k_order)
+    """See the module docstring; the orderings (:func:`seeded_orderings`) and each p-value's tie-breaking draw
+    come from ``seed``."""
+    k_theta = jax.random.split(jax.random.key(seed))[1]
+    perm = seeded_orderings(len(np.asarray(stream)), num_orderings, seed)
     z = jnp.asarray(stream, jnp.float32)[perm]
     p = jax.vmap(drift.conformal_pvalues, in_axes=(None, 0, 0))(jnp.asarray(reference, jnp.float32), z,
                                                                   jax.random.split(k_theta, num_orderings))
