@@ -9,12 +9,10 @@ import math
 import os
 from pathlib import Path
 import random
-import re
 import signal
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -23,7 +21,7 @@ pytest.importorskip("openpi")
 pytest.importorskip("openpi_client")
 
 from openpi_client import websocket_client_policy  # noqa: E402
-from test_server_sigterm import REPO, STARTUP_S, _detector  # noqa: E402
+from test_server_sigterm import REPO, _detector, _listening_port, server_env  # noqa: E402
 import websockets  # noqa: E402
 
 from openpi_hooks.small_models import tiny  # noqa: E402
@@ -67,13 +65,11 @@ class _WarmServers:
         self.next = self._spawn()
 
     def _spawn(self) -> tuple[subprocess.Popen, Path]:
-        env = dict(os.environ, JAX_PLATFORMS="cpu")
-        env.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO / ".cache" / "jax"))
         self.count += 1
         log_path = self.tmp_path / f"server_{self.count}.log"
         with open(log_path, "w") as log:
             proc = subprocess.Popen([sys.executable, "-c", _WARM, "--host", "127.0.0.1", "--port", "0",
-                                     *self.options], cwd=REPO, env=env, stdin=subprocess.PIPE, stdout=log,
+                                     *self.options], cwd=REPO, env=server_env(), stdin=subprocess.PIPE, stdout=log,
                                     stderr=subprocess.STDOUT)
         return proc, log_path
 
@@ -82,18 +78,9 @@ class _WarmServers:
         proc, log_path = self.next
         proc.stdin.write(b"go\n")
         proc.stdin.close()
-        deadline = time.monotonic() + STARTUP_S
-        while time.monotonic() < deadline:
-            found = re.search(r"serving on 127\.0\.0\.1:(\d+)", log_path.read_text())
-            if found:
-                self.next = self._spawn()
-                return proc, int(found.group(1)), log_path
-            if proc.poll() is not None:
-                break
-            time.sleep(0.2)
-        proc.kill()
-        proc.wait(30)
-        raise AssertionError(f"the server did not come up:\n{log_path.read_text()[-3000:]}")
+        port = _listening_port(proc, log_path)
+        self.next = self._spawn()
+        return proc, port, log_path
 
     def close(self) -> None:
         self.next[0].kill()

@@ -62,17 +62,28 @@ def _close_code(ws, timeout_s: float = 60) -> int | None:
 
 def _start_server(tmp_path: Path, *options: str) -> tuple[subprocess.Popen, int, Path]:
     """``python -m openpi_hooks.serving.serve --port 0 ...`` with its log in a file; returns once it listens."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO / ".cache" / "jax"))
     log_path = tmp_path / "server.log"
     with open(log_path, "w") as log:
         proc = subprocess.Popen([sys.executable, "-m", "openpi_hooks.serving.serve", "--host", "127.0.0.1",
-                                 "--port", "0", *options], cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+                                 "--port", "0", *options], cwd=REPO, env=server_env(), stdout=log,
+                                stderr=subprocess.STDOUT)
+    return proc, _listening_port(proc, log_path), log_path
+
+
+def server_env() -> dict:
+    """A server subprocess's environment: CPU JAX, the suite's persistent compilation cache."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO / ".cache" / "jax"))
+    return env
+
+
+def _listening_port(proc: subprocess.Popen, log_path: Path) -> int:
+    """The port a starting server says it serves on, once it does (killed, with its log, if it never does)."""
     deadline = time.monotonic() + STARTUP_S
     while time.monotonic() < deadline:
         found = re.search(r"serving on 127\.0\.0\.1:(\d+)", log_path.read_text())
         if found:
-            return proc, int(found.group(1)), log_path
+            return int(found.group(1))
         if proc.poll() is not None:
             break
         time.sleep(0.2)
