@@ -147,7 +147,7 @@ def stages(cache: Path, products: Path) -> list[Stage]:
                  *ROLLOUT_ARGS[kind], "--quiet", "--features", *FEATURES[kind],
                  "--log", str(logs / f"rollouts_{kind}_{suite}.log")),),
                 inputs=(compact,), products=(out_store, logs / f"rollouts_{kind}_{suite}.log"),
-                episodes=len(parse_range(tasks, 10, "task")) * len(parse_range(episodes, 50, "episode"))))
+                episodes=episode_count(tasks, episodes)))
         base, *shifted = suites
         if kind in SEARCH_PRESET:  # right after the base store: the search reads nothing else
             at = next(i for i, s in enumerate(out) if s.products[:1] == (base,)) + 1
@@ -188,7 +188,7 @@ def drift_stages(kind: str, suites: Sequence[Path], products: Path) -> list[Stag
             ("train", "--store", str(base), "--feature", DETECTOR_FEATURE[kind], "--model", "mlp", "--out",
              str(detector), "--overwrite"),), inputs=(base,), products=(detector,)),
         _stream_rollouts(kind, fresh, FRESH, products),
-        _stream_rollouts(kind, broken, BROKEN, products, "--norm-stats", str(norm_stats)),
+        _stream_rollouts(kind, broken, BROKEN, products, norm_stats=norm_stats),
         Stage(f"drift:{kind}", tuple(
             ("audit", "--detector", str(detector), "--store", str(store), *(("--tasks", which) if which else ()),
              "--out", str(audit)) for (store, which), audit in zip(streams, audits, strict=True)),
@@ -196,16 +196,24 @@ def drift_stages(kind: str, suites: Sequence[Path], products: Path) -> list[Stag
     ]
 
 
-def _stream_rollouts(kind: str, out: Path, where: tuple[str, str, str], products: Path, *extra: str) -> Stage:
-    """rollouts:KIND:NAME of a drift stream: the detector's feature only, no K samples."""
+def _stream_rollouts(kind: str, out: Path, where: tuple[str, str, str], products: Path, *,
+                     norm_stats: Path | None = None) -> Stage:
+    """rollouts:KIND:NAME of a drift stream: the detector's feature only, no K samples (``norm_stats``: the
+    policy normalised with these instead of its own)."""
     suite, tasks, episodes = where
     log = products / "logs" / f"rollouts_{kind}_{out.name}.log"
+    broken = () if norm_stats is None else ("--norm-stats", str(norm_stats))
     return Stage(f"rollouts:{kind}:{out.name}", (
         ("organism", "rollouts", "--policy", str(products / kind), "--out", str(out), "--half-precision",
-         "--suite", suite, "--tasks", tasks, "--episodes", episodes, *ROLLOUT_ARGS[kind], *extra, "--quiet",
+         "--suite", suite, "--tasks", tasks, "--episodes", episodes, *ROLLOUT_ARGS[kind], *broken, "--quiet",
          "--features", DETECTOR_FEATURE[kind], "--log", str(log)),),
-        inputs=(products / kind, *(Path(x) for x in extra[1:])), products=(out, log),
-        episodes=len(parse_range(tasks, 10, "task")) * len(parse_range(episodes, 50, "episode")))
+        inputs=(products / kind, *(() if norm_stats is None else (norm_stats,))), products=(out, log),
+        episodes=episode_count(tasks, episodes))
+
+
+def episode_count(tasks: str, episodes: str) -> int:
+    """How many episodes a rollout stage's ``--tasks`` × ``--episodes`` ranges make."""
+    return len(parse_range(tasks, 10, "task")) * len(parse_range(episodes, 50, "episode"))
 
 
 def search_stages(kind: str, base: Path, cache: Path, products: Path) -> list[Stage]:

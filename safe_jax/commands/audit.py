@@ -89,11 +89,9 @@ def _stream_rows(a: Audit, det, batch: RolloutBatch, *, own: bool) -> np.ndarray
                           "and calibrated it; audit fresh episodes of those tasks (another store)")
     recorded = det.meta.get("split")
     split = splits.recorded_split(batch.task_ids, recorded) if own else None
-    if (split is None and own) or not recorded or "seen_tasks" not in recorded:
+    if not recorded or "seen_tasks" not in recorded or (own and split is None):
         raise checkpoint.CheckpointError(f"{a.detector}: no task split recorded (use safe-jax train)")
-    if own:
-        return split.eval_unseen
-    return np.flatnonzero(np.isin(batch.task_ids, recorded[f"{which}_tasks"]))
+    return split.eval_unseen if own else np.flatnonzero(np.isin(batch.task_ids, recorded[f"{which}_tasks"]))
 
 
 def _rate(x: float | None) -> str:
