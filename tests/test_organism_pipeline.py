@@ -109,6 +109,14 @@ def test_a_started_rollout_stage_counts_its_stored_episodes(tmp_path):
     P.record_path(products, stage).parent.mkdir(parents=True)
     P.record_path(products, stage).write_text(json.dumps({"stage": stage.name, "runs": []}))
     assert "| rollouts:k:suite | started (2 of 5 episodes) |" in P.status_markdown([P.state_of(stage, products)])
+    # a finished stage of the same command on another suite is not quoted as this one's cost
+    other = P.Stage("rollouts:k:other", (), inputs=(), products=(tmp_path / "other",))
+    (tmp_path / "other").mkdir()
+    run = {"wall_s": 600.0, "rc": 0, "load_1m": {"start": 1, "mean": 1, "max": 1, "end": 1}}
+    digests = {str(tmp_path / "other"): P.digest(tmp_path / "other")}
+    P.record_path(products, other).write_text(json.dumps({"runs": [run], "products": digests}))
+    table = P.status_markdown([P.state_of(other, products), P.state_of(stage, products)])
+    assert "| rollouts:k:other | done |" in table and "as rollouts:k:other measured" not in table
     # the real chain's rollout stages know their size: tasks x episodes of each suite
     chain = {s.name: s for s in P.stages(tmp_path / "cache", products)}
     assert chain["rollouts:pi0:libero_object"].episodes == 200

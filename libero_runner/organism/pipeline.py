@@ -399,8 +399,9 @@ def status_markdown(states: Sequence[StageState]) -> str:
         lines.append("\nevery stage is done" if all(s.state == "done" for s in states)
                      else "\nno stage can run now: each one left needs a stage that is not done")
     else:
-        # only a finished stage's wall time measures a whole stage; a stopped one's runs cover part of it
-        measured = [s for s in states if s.stage.name.split(":")[0] == nxt.name.split(":")[0] and s.wall_s
+        # only a finished stage's wall time measures a whole stage (a stopped one's runs cover part of it), and
+        # only one of the same command on the same suite or search arm (another kind's counts)
+        measured = [s for s in states if _family(s.stage.name) == _family(nxt.name) and s.wall_s
                     and s.state.startswith("done")]
         cost = (f"{measured[0].wall_s / 60:.0f} min, as {measured[0].stage.name} measured" if measured
                 else f"about {nxt.estimate_min:.0f} min (earlier runs of the same commands)" if nxt.estimate_min
@@ -413,6 +414,12 @@ def status_markdown(states: Sequence[StageState]) -> str:
         lines.append(f"\nnext: {nxt.name} ({cost}):")
         lines += [f"  safe-jax {' '.join(argv)}" for argv in nxt.commands]
     return "\n".join(lines)
+
+
+def _family(name: str) -> tuple[str, str]:
+    """A stage's command and what it runs on (``rollouts:KIND:SUITE`` -> rollouts, SUITE; ``search:KIND:ARM``)."""
+    parts = name.split(":")
+    return parts[0], parts[-1]
 
 
 def resolve(names: Sequence[str], all_stages: Sequence[Stage]) -> list[Stage]:
