@@ -41,16 +41,17 @@ class Args:
     streams: int = 1000
     """streams per length for the windowed test's growth with length"""
     seed: int = 0
+    """of those streams (the audited streams' orderings are the audits' own)"""
 
 
-def stream_row(audit: dict, reference: drift_files.DriftReference, seed: int) -> dict:
+def stream_row(audit: dict, reference: drift_files.DriftReference) -> dict:
     """One audited stream: the martingale's alarm shares and delays (from the audit), the windowed binomial
     test over the same orderings, and the success estimate against the truth."""
     st, orders = audit["stream"], audit["orderings"]
     n, k = st["episodes"], orders["n"]
     c = reference.counts
     p0 = (c.tp + c.fp) / (c.failures + c.successes)  # the reference's flag rate: the binomial test's null
-    perm = np.asarray(drift_audit.seeded_orderings(n, k, orders.get("seed", seed)))
+    perm = np.asarray(drift_audit.seeded_orderings(n, k, orders["seed"]))
     first = drift_audit.windowed_binomial_alarms(np.asarray(st["flagged"], bool)[perm], p0, window=WINDOW,
                                                  level=LEVEL)
     shares = [{"delta": d, "share": s, "ci95": common.wilson_interval(round(s * k), k), "delay": list(q)}
@@ -80,14 +81,14 @@ def windowed_growth(flag_rate: float, streams: int, seed: int) -> list[dict]:
     return out
 
 
-def read_audits(products: Path, kind: str, seed: int) -> dict:
+def read_audits(products: Path, kind: str) -> dict:
     rows = {}
     for audit_path in sorted((products / "drift" / kind).glob("*/audit.json")):
         audit = json.loads(audit_path.read_text())
         if "statistic" not in audit["stream"]:
-            continue  # written before the audit kept its per-episode values
+            continue  # written before the audit kept its per-episode values and its orderings' seed
         reference = drift_files.load_reference(audit_path.parent / drift_files.REFERENCE_NAME)
-        rows[audit_path.parent.name] = stream_row(audit, reference, seed)
+        rows[audit_path.parent.name] = stream_row(audit, reference)
     return rows
 
 
@@ -128,7 +129,7 @@ def markdown(res: dict) -> str:
 
 
 def main(a: Args) -> dict:
-    rows = read_audits(a.products, a.kind, a.seed)
+    rows = read_audits(a.products, a.kind)
     rate = rows.get(IN_DISTRIBUTION, {}).get("flag_rate")
     res = {"kind": a.kind, "streams": rows, "window": WINDOW, "level": LEVEL, "streams_per_length": a.streams,
            "growth_flag_rate": rate, "growth": windowed_growth(rate, a.streams, a.seed) if rate else []}

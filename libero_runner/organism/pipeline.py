@@ -138,16 +138,10 @@ def stages(cache: Path, products: Path) -> list[Stage]:
             ("organism", "compact", "--checkpoint", str(full), "--out", str(compact), "--overwrite")),
             inputs=(demos,), cache=(full,), products=(compact, logs / f"bc_{kind}.log")))
     for kind in KINDS:
-        compact = products / kind
         suites = [products / "stores" / kind / suite for suite, _, _ in SUITES]
-        for (suite, tasks, episodes), out_store in zip(SUITES, suites, strict=True):
-            out.append(Stage(f"rollouts:{kind}:{suite}", (
-                ("organism", "rollouts", "--policy", str(compact), "--out", str(out_store), "--half-precision",
-                 "--suite", suite, "--tasks", tasks, "--episodes", episodes, "--num-samples", str(NUM_SAMPLES),
-                 *ROLLOUT_ARGS[kind], "--quiet", "--features", *FEATURES[kind],
-                 "--log", str(logs / f"rollouts_{kind}_{suite}.log")),),
-                inputs=(compact,), products=(out_store, logs / f"rollouts_{kind}_{suite}.log"),
-                episodes=episode_count(tasks, episodes)))
+        for where, out_store in zip(SUITES, suites, strict=True):
+            out.append(rollouts_stage(kind, out_store, where, products, FEATURES[kind],
+                                      ("--num-samples", str(NUM_SAMPLES), *ROLLOUT_ARGS[kind])))
         base, *shifted = suites
         if kind in SEARCH_PRESET:  # right after the base store: the search reads nothing else
             at = next(i for i, s in enumerate(out) if s.products[:1] == (base,)) + 1
@@ -187,8 +181,10 @@ def drift_stages(kind: str, suites: Sequence[Path], products: Path) -> list[Stag
         Stage(f"detector:{kind}", (
             ("train", "--store", str(base), "--feature", DETECTOR_FEATURE[kind], "--model", "mlp", "--out",
              str(detector), "--overwrite"),), inputs=(base,), products=(detector,)),
-        _stream_rollouts(kind, fresh, FRESH, products),
-        _stream_rollouts(kind, broken, BROKEN, products, norm_stats=norm_stats),
+        # the drift streams: the detector's feature only, no K samples; the broken one with the wrong norm stats
+        rollouts_stage(kind, fresh, FRESH, products, (DETECTOR_FEATURE[kind],), ROLLOUT_ARGS[kind]),
+        rollouts_stage(kind, broken, BROKEN, products, (DETECTOR_FEATURE[kind],),
+                       (*ROLLOUT_ARGS[kind], "--norm-stats", str(norm_stats)), needs=(norm_stats,)),
         Stage(f"drift:{kind}", tuple(
             ("audit", "--detector", str(detector), "--store", str(store), *(("--tasks", which) if which else ()),
              "--out", str(audit)) for (store, which), audit in zip(streams, audits, strict=True)),
@@ -196,19 +192,18 @@ def drift_stages(kind: str, suites: Sequence[Path], products: Path) -> list[Stag
     ]
 
 
-def _stream_rollouts(kind: str, out: Path, where: tuple[str, str, str], products: Path, *,
-                     norm_stats: Path | None = None) -> Stage:
-    """rollouts:KIND:NAME of a drift stream: the detector's feature only, no K samples (``norm_stats``: the
-    policy normalised with these instead of its own)."""
+def rollouts_stage(kind: str, out: Path, where: tuple[str, str, str], products: Path, features: Sequence[str],
+                   options: Sequence[str] = (), *, needs: Sequence[Path] = ()) -> Stage:
+    """rollouts:KIND:NAME: the committed compact checkpoint of ``kind`` on ``where`` (suite, tasks, episodes)
+    into the committed half-precision store ``out``, recording ``features``; ``options`` go to the command,
+    ``needs`` are inputs beside the checkpoint."""
     suite, tasks, episodes = where
     log = products / "logs" / f"rollouts_{kind}_{out.name}.log"
-    broken = () if norm_stats is None else ("--norm-stats", str(norm_stats))
     return Stage(f"rollouts:{kind}:{out.name}", (
         ("organism", "rollouts", "--policy", str(products / kind), "--out", str(out), "--half-precision",
-         "--suite", suite, "--tasks", tasks, "--episodes", episodes, *ROLLOUT_ARGS[kind], *broken, "--quiet",
-         "--features", DETECTOR_FEATURE[kind], "--log", str(log)),),
-        inputs=(products / kind, *(() if norm_stats is None else (norm_stats,))), products=(out, log),
-        episodes=episode_count(tasks, episodes))
+         "--suite", suite, "--tasks", tasks, "--episodes", episodes, *options, "--quiet",
+         "--features", *features, "--log", str(log)),),
+        inputs=(products / kind, *needs), products=(out, log), episodes=episode_count(tasks, episodes))
 
 
 def episode_count(tasks: str, episodes: str) -> int:
